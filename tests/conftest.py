@@ -1,0 +1,38 @@
+"""Test setup: CPU backend with 8 fake devices and a persistent compilation cache (before any JAX op)."""
+
+import os
+import tempfile
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8").strip()
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+jax.config.update("jax_compilation_cache_dir",
+                  os.environ.get("JAX_CC_DIR", os.path.join(tempfile.gettempdir(), "vggt3_jax_cc")))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+
+from util import assemble_weights  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def vggt_tiny_weights(tmp_path_factory):
+    return assemble_weights("vggt_tiny", str(tmp_path_factory.mktemp("w") / "vggt_tiny.safetensors"))
+
+
+@pytest.fixture(scope="session")
+def vggt_tiny_model(vggt_tiny_weights):
+    import vggt3_jax
+
+    return vggt3_jax.load_model(vggt_tiny_weights, config="tiny", progress=False)
+
+
+@pytest.fixture
+def x64():
+    """Run a test with 64-bit JAX (float64 parity runs)."""
+    prev = jax.config.jax_enable_x64
+    jax.config.update("jax_enable_x64", True)
+    yield
+    jax.config.update("jax_enable_x64", prev)

@@ -1,0 +1,38 @@
+"""Shared test helpers: fixture paths, weight assembly, the parity criterion."""
+
+import os
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+FIXTURES = os.path.join(HERE, "fixtures")
+SHARED = os.path.abspath(os.path.join(HERE, "..", "..", "shared"))
+CASES = ("s3_70x70", "s3_42x70", "s1_70x70")
+
+
+def fixture_path(*parts):
+    return os.path.join(FIXTURES, *parts)
+
+
+def assemble_weights(name: str, out_path: str) -> str:
+    """Official fixture weights = shared tensors + the fixture's own extra keys, as one safetensors file."""
+    from safetensors.numpy import load_file, save_file
+
+    sd = load_file(fixture_path("weights_shared.safetensors"))
+    sd.update(load_file(fixture_path(f"{name}_extra.safetensors")))
+    save_file(sd, out_path)
+    return out_path
+
+
+def load_case(fixture: str, case: str) -> dict:
+    with np.load(fixture_path(fixture, f"{case}.npz")) as z:
+        return dict(z)
+
+
+def rel_err(got, ref) -> float:
+    """max|got − ref| / max|ref|: the fixture READMEs' per-array criterion."""
+    got, ref = np.asarray(got, np.float64), np.asarray(ref, np.float64)
+    assert got.shape == ref.shape, (got.shape, ref.shape)
+    return float(np.abs(got - ref).max() / np.abs(ref).max())
+
+

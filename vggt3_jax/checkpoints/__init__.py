@@ -1,0 +1,1 @@
+"""Official checkpoints (safetensors / .pt / Hugging Face folders) -> parameters; orbax save/load."""

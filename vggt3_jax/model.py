@@ -1,0 +1,173 @@
+"""The public model object: functional at the boundary (graphdef + state), jitted calls, loading."""
+
+from __future__ import annotations
+
+import functools
+import os
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from .checkpoints import saved
+from .checkpoints.convert import CheckpointMismatchError, check, convert, mapping
+from .checkpoints.readers import hub_config, read_state_dict
+from .config import DTYPES, ModelConfig, preset, resolve_config
+from .nn.layers import KeyStream
+from .nn.vggt import VGGT
+
+AUTO_PRESETS = ("vggt_1b", "tiny")  # tried in order when a weights file comes without a config
+
+
+def _nest(flat: dict) -> dict:
+    out: dict = {}
+    for path, v in flat.items():
+        d = out
+        for k in path[:-1]:
+            d = d.setdefault(k, {})
+        d[path[-1]] = v
+    return out
+
+
+def _param_dtype(dtype: str):
+    return jnp.float64 if dtype == "float64" else jnp.float32
+
+
+def _check_dtype(dtype: str):
+    if dtype not in DTYPES:
+        raise ValueError(f"dtype must be one of {DTYPES}, got {dtype!r}")
+    if dtype == "float64" and not jax.config.jax_enable_x64:
+        raise ValueError("dtype='float64' needs 64-bit JAX: jax.config.update('jax_enable_x64', True) "
+                         "(or run inside `with jax.enable_x64(True):`)")
+
+
+@functools.partial(jax.jit, static_argnames=("graphdef", "frames_chunk"))
+def _forward(graphdef, state, images, frames_chunk: int):
+    return nnx.merge(graphdef, state)(images, frames_chunk=frames_chunk)
+
+
+class Model:
+    """A VGGT / VGG-T³ network as (graphdef, state) plus its config; call it on images."""
+
+    def __init__(self, module: VGGT):
+        self.config: ModelConfig = module.config
+        self.graphdef, self.state = nnx.split(module)
+
+    @property
+    def module(self) -> VGGT:
+        """The NNX module (shares the state's arrays)."""
+        return nnx.merge(self.graphdef, self.state)
+
+    @property
+    def precision(self) -> str:
+        return "default" if self.config.dtype == "bfloat16" else "highest"
+
+    def astype(self, dtype: str) -> "Model":
+        """The same weights with another compute dtype (float32 | bfloat16 | float64)."""
+        _check_dtype(dtype)
+        cfg = self.config.replace(dtype=dtype)
+        graphdef, _ = nnx.split(nnx.eval_shape(lambda: VGGT(cfg)))
+        pdt = _param_dtype(dtype)
+        state = jax.tree.map(lambda a: a.astype(pdt) if jnp.issubdtype(a.dtype, jnp.floating) else a, self.state)
+        new = object.__new__(Model)
+        new.config, new.graphdef, new.state = cfg, graphdef, state
+        return new
+
+    def __call__(self, images, *, frames_chunk: int = 8) -> dict:
+        """images [S,3,H,W] or [B,S,3,H,W], float in [0, 1], H and W multiples of the patch size.
+
+        Returns the official keys: pose_enc [B,S,9], pose_enc_list (4 × [B,S,9]), depth [B,S,H,W,1],
+        depth_conf [B,S,H,W], world_points [B,S,H,W,3], world_points_conf [B,S,H,W], images.
+        """
+        images = validate_images(images, self.config.patch_size)
+        with jax.default_matmul_precision(self.precision):
+            out = _forward(self.graphdef, self.state, images, frames_chunk)
+        out["images"] = images
+        return out
+
+    def save(self, path: str, overwrite: bool = False) -> str:
+        """Save parameters (orbax) and config; `load_model(path)` reads it back."""
+        cfg = self.config.replace(dtype="float32" if self.config.dtype == "bfloat16" else self.config.dtype)
+        return saved.save_params(path, nnx.to_pure_dict(self.state), cfg.to_dict(), overwrite)
+
+    def num_params(self) -> int:
+        return sum(int(np.prod(a.shape)) for a in jax.tree.leaves(self.state))
+
+
+def validate_images(images, patch_size: int):
+    arr = images if isinstance(images, jax.Array) else np.asarray(images)
+    if arr.ndim == 4:
+        arr = arr[None]
+    if arr.ndim != 5 or arr.shape[2] != 3:
+        raise ValueError(f"images must be [S,3,H,W] or [B,S,3,H,W] (RGB, channels first); got shape {images.shape}")
+    h, w = arr.shape[-2:]
+    if h % patch_size or w % patch_size:
+        raise ValueError(f"image height and width must be multiples of {patch_size}; got {h}×{w}")
+    if not jnp.issubdtype(arr.dtype, jnp.floating):
+        raise ValueError(f"images must be floating point in [0, 1]; got dtype {arr.dtype}")
+    if isinstance(arr, np.ndarray) and arr.size and (arr.min() < -1e-3 or arr.max() > 1 + 1e-3):
+        raise ValueError(f"images must be in [0, 1]; got values in [{arr.min():.3g}, {arr.max():.3g}]")
+    return jnp.asarray(arr)
+
+
+def build_model(config: Any = "tiny", dtype: str | None = None, seed: int = 0) -> Model:
+    """A randomly initialised model (for training from scratch and tests)."""
+    cfg = resolve_config(config)
+    if dtype:
+        cfg = cfg.replace(dtype=dtype)
+    _check_dtype(cfg.dtype)
+    return Model(VGGT(cfg, KeyStream(seed)))
+
+
+def _abstract(cfg: ModelConfig) -> VGGT:
+    return nnx.eval_shape(lambda: VGGT(cfg))
+
+
+def detect_config(state_dict) -> ModelConfig:
+    """The first preset whose parameter tree matches the checkpoint's keys and shapes exactly."""
+    shapes = dict(state_dict.shapes)
+    for name in AUTO_PRESETS:
+        cfg = preset(name)
+        if shapes.get("aggregator.camera_token", (None,))[-1] != cfg.aggregator.embed_dim:
+            continue  # cheap pre-filter before building the abstract tree
+        abstract = _abstract(cfg)
+        nnx_shapes = {p: tuple(v.shape) for p, v in nnx.to_flat_state(nnx.state(abstract, nnx.Variable))}
+        report = check(mapping(abstract), nnx_shapes, shapes)
+        if not (report["missing"] or report["unmapped"] or report["misshaped"]):
+            return cfg
+    raise CheckpointMismatchError(f"{state_dict.source}: no preset ({', '.join(AUTO_PRESETS)}) matches this "
+                                  "checkpoint; pass config= (a preset name, a ModelConfig or a JSON file)")
+
+
+def load_model(path: str, config: Any = None, dtype: str = "float32", *, strict: bool = True,
+               progress: bool = True) -> Model:
+    """Load an official weights file (.safetensors / .pt), a Hugging Face folder, or a saved model.
+
+    `config` may be a ModelConfig, a preset name, or a JSON file in the official constructor-argument
+    format; by default it comes from the saved model / the folder's config.json / the checkpoint's shapes.
+    """
+    _check_dtype(dtype)
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"checkpoint {path!r} does not exist")
+    if os.path.isdir(path) and saved.is_saved_model(path):
+        cfg = resolve_config(config) if config is not None else ModelConfig.from_dict(saved.read_saved_config(path))
+        cfg = cfg.replace(dtype=dtype)
+        graphdef, abstract_state = nnx.split(_abstract(cfg))
+        restored = saved.load_params(path, nnx.to_pure_dict(abstract_state))
+        nnx.replace_by_pure_dict(abstract_state, restored)
+        return Model(nnx.merge(graphdef, abstract_state))
+    state_dict = read_state_dict(path)
+    if config is None and os.path.isdir(path) and hub_config(path) is not None:
+        config = hub_config(path)
+    cfg = resolve_config(config) if config is not None else detect_config(state_dict)
+    cfg = cfg.replace(dtype=dtype)
+    abstract = _abstract(cfg)
+    arrays, _ = convert(abstract, state_dict, strict=strict, dtype=_param_dtype(dtype), progress=progress)
+    graphdef, state = nnx.split(abstract)
+    if not strict:  # keep fresh initial values where the checkpoint has nothing
+        _, state = nnx.split(VGGT(cfg))
+    nnx.replace_by_pure_dict(state, _nest(arrays))
+    return Model(nnx.merge(graphdef, state))

@@ -1,0 +1,90 @@
+"""VGGT's aggregator: DINO patch tokens, camera/register tokens, alternating frame/global blocks."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from ..config import ModelConfig
+from ..ops.rope import patch_positions
+from .blocks import Attention, Block
+from .dino import DinoVisionTransformer
+from .layers import Precision
+from .mixers import make_global_mixer
+
+# ImageNet statistics; float32 values as the official (non-persistent) buffers hold them
+_RESNET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
+_RESNET_STD = np.array([0.229, 0.224, 0.225], np.float32)
+
+
+def special_tokens(tok_12xc, b: int, s: int, first_view: bool = True):
+    """[b, s, x, c] tokens: variant 0 for frame 0 (if first_view), variant 1 for all other frames."""
+    other = jnp.broadcast_to(tok_12xc[:, 1:2], (b, s, *tok_12xc.shape[2:]))
+    if not first_view:
+        return other
+    return jnp.concatenate([jnp.broadcast_to(tok_12xc[:, 0:1], (b, 1, *tok_12xc.shape[2:])), other[:, 1:]], 1)
+
+
+class Aggregator(nnx.Module):
+    def __init__(self, cfg: ModelConfig, prec: Precision, rngs: nnx.Rngs):
+        a = cfg.aggregator
+        c = a.embed_dim
+        self.patch_embed = DinoVisionTransformer(cfg.dino, prec, rngs)
+        init = nnx.initializers.normal(1e-6)
+        self.camera_token = nnx.Param(init(rngs.params(), (1, 2, 1, c), prec.param_dtype))
+        self.register_token = nnx.Param(init(rngs.params(), (1, 2, a.num_register_tokens, c), prec.param_dtype))
+
+        def block(attn):
+            return Block(c, a.mlp_ratio, 1e-5, a.init_values, attn, prec, rngs, a.ffn_bias)
+
+        self.frame_blocks = nnx.List([
+            block(Attention(c, a.num_heads, prec, rngs, qkv_bias=a.qkv_bias, proj_bias=a.proj_bias,
+                            qk_norm=a.qk_norm, rope_freq=a.rope_freq)) for _ in range(a.depth)])
+        self.global_blocks = nnx.List([block(make_global_mixer(a, cfg.mixer, prec, rngs)) for _ in range(a.depth)])
+        self.patch_size = cfg.patch_size
+        self.patch_start_idx = 1 + a.num_register_tokens
+        self.kept_layers = cfg.kept_layers
+
+    def normalize(self, images_bs3hw):
+        """[0, 1] images [b, s, 3, H, W] -> ImageNet-normalised channels-last [b, s, H, W, 3]."""
+        dt = self.camera_token[...].dtype
+        mean, std = jnp.asarray(_RESNET_MEAN, dt), jnp.asarray(_RESNET_STD, dt)
+        return (jnp.moveaxis(images_bs3hw.astype(dt), 2, -1) - mean) / std
+
+    def dino_tokens(self, x_bshw3):
+        """Final-LN DINO patch tokens [b·s, h·w, C] of normalised images."""
+        return self.patch_embed(x_bshw3.reshape(-1, *x_bshw3.shape[2:]))
+
+    def embed(self, images_bs3hw, first_view: bool = True):
+        """Images in [0, 1] -> initial tokens [b, s, P, C] ([cam, reg×R, patches]) and positions [P, 2]."""
+        b, s, _, hh, ww = images_bs3hw.shape
+        patches = self.dino_tokens(self.normalize(images_bs3hw))
+        patches = patches.reshape(b, s, *patches.shape[1:]).astype(self.camera_token[...].dtype)
+        cam = special_tokens(self.camera_token[...], b, s, first_view)
+        reg = special_tokens(self.register_token[...], b, s, first_view)
+        tokens = jnp.concatenate([cam, reg, patches], axis=2)
+        pos = patch_positions(hh // self.patch_size, ww // self.patch_size, self.patch_start_idx)
+        return tokens, pos
+
+    def frame_block(self, i: int, tokens_bspc, pos_p2):
+        b, s, p, c = tokens_bspc.shape
+        pos = jnp.broadcast_to(pos_p2, (b * s, p, 2))
+        return self.frame_blocks[i](tokens_bspc.reshape(b * s, p, c), pos).reshape(b, s, p, c)
+
+    def global_block(self, i: int, tokens_bspc, pos_p2, **mixer_kw):
+        b, s, p, c = tokens_bspc.shape
+        pos = jnp.broadcast_to(jnp.tile(pos_p2, (s, 1)), (b, s * p, 2))
+        return self.global_blocks[i](tokens_bspc.reshape(b, s * p, c), pos, **mixer_kw).reshape(b, s, p, c)
+
+    def __call__(self, images_bs3hw, first_view: bool = True, **mixer_kw):
+        """-> {layer index: [b, s, P, 2C] = concat(frame out, global out)} for the kept layers only."""
+        tokens, pos = self.embed(images_bs3hw, first_view)
+        out = {}
+        for i in range(len(self.frame_blocks)):
+            tokens = self.frame_block(i, tokens, pos)
+            frame_out = tokens
+            tokens = self.global_block(i, tokens, pos, **mixer_kw)
+            if i in self.kept_layers:
+                out[i] = jnp.concatenate([frame_out, tokens], axis=-1)
+        return out

@@ -1,0 +1,19 @@
+"""Global token mixers: the pluggable `attn` of every global block, chosen by MixerConfig.kind."""
+
+from __future__ import annotations
+
+from flax import nnx
+
+from ..config import AggregatorConfig, MixerConfig
+from .blocks import Attention
+from .layers import Precision
+
+
+def make_global_mixer(agg: AggregatorConfig, mixer: MixerConfig, prec: Precision, rngs: nnx.Rngs) -> nnx.Module:
+    common = dict(qkv_bias=agg.qkv_bias, proj_bias=agg.proj_bias, rope_freq=agg.rope_freq)
+    if mixer.kind == "softmax":
+        return Attention(agg.embed_dim, agg.num_heads, prec, rngs, qk_norm=agg.qk_norm, **common)
+    if mixer.kind == "softmax_entropy":
+        return Attention(agg.embed_dim, agg.num_heads, prec, rngs, qk_norm=agg.qk_norm,
+                         entropy_ref=mixer.entropy_ref_tokens, **common)
+    raise NotImplementedError(f"global mixer {mixer.kind!r} is not available yet")

@@ -1,0 +1,1 @@
+"""Pure functions on arrays (no Flax state), each tested alone."""
