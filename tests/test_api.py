@@ -24,7 +24,7 @@ def test_bf16_mode_stays_near_fp32(vggt_tiny_model):
 def test_bf16_keeps_fp32_residual_stream(vggt_tiny_model):
     bf16 = vggt_tiny_model.astype("bfloat16").module
     x = np.asarray(load_case("vggt_tiny", "s1_70x70")["images"])
-    layers = jax.jit(lambda m, im: m.aggregator(im))(bf16, x)
+    layers, _ = jax.jit(lambda m, im: m.aggregator(im))(bf16, x)
     assert all(v.dtype == np.float32 for v in layers.values())
 
 

@@ -24,7 +24,7 @@ F64_TOL = {"s3_70x70": 1e-12, "s1_70x70": 1e-12, "s3_42x70": 5e-7}
 def _internals(module, images):
     """DINO patch tokens and the aggregated layers, as the fixture stores them."""
     agg = module.aggregator
-    return agg.dino_tokens(agg.normalize(images)), agg(images)
+    return agg.dino_tokens(agg.normalize(images)), agg(images)[0]
 
 
 def _outputs(model, ref):

@@ -18,7 +18,7 @@ from .config import DTYPES, ModelConfig, preset, resolve_config
 from .nn.layers import KeyStream
 from .nn.vggt import VGGT
 
-AUTO_PRESETS = ("vggt_1b", "tiny")  # tried in order when a weights file comes without a config
+AUTO_PRESETS = ("vggt_1b", "vggt3_1b", "tiny", "tiny_ttt")  # tried in order when a weights file comes without a config
 
 
 def _nest(flat: dict) -> dict:

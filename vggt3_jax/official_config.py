@@ -18,11 +18,12 @@ def _pick(cls, d: dict, **rename) -> dict:
     return out
 
 
-def _dpt(d: dict | None, layers) -> DPTHeadConfig | None:
+def _dpt(d: dict | None, layers, ttt: bool) -> DPTHeadConfig | None:
     if d is None:
         return None
     kw = _pick(DPTHeadConfig, d)
     kw.setdefault("intermediate_layer_idx", tuple(layers))
+    kw["pos_embed_float32"] = not ttt  # VGG-T³'s DPT keeps its uv embedding in the token dtype
     if d.get("feature_only"):
         raise ValueError("feature_only DPT heads (track head) are not supported")
     return DPTHeadConfig(**kw)
@@ -57,8 +58,8 @@ def from_official(d: dict) -> ModelConfig:
         dino=dino,
         aggregator=AggregatorConfig(**_pick(AggregatorConfig, agg)),
         camera_head=CameraHeadConfig(**_pick(CameraHeadConfig, cam)) if cam else None,
-        depth_head=_dpt(d.get("depth_head"), layers),
-        point_head=_dpt(d.get("point_head"), layers),
+        depth_head=_dpt(d.get("depth_head"), layers, mixer.kind == "ttt"),
+        point_head=_dpt(d.get("point_head"), layers, mixer.kind == "ttt"),
         mixer=mixer,
     )
 

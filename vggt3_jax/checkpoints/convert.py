@@ -15,6 +15,19 @@ from flax import nnx
 from ..nn.layers import ConvTranspose
 
 SKIPPED_PREFIXES = ("track_head.",)  # out of scope: reported as skipped, by prefix
+# The official ShortConv registers one conv under two names (`self.conf = self.conv.to(...)`), so its
+# state dict lists the tensor twice; load_state_dict keeps the later key, `conf`, and so do we.
+ALIAS_SUFFIXES = ((".short_conv_qkv.2.conf.weight", ".short_conv_qkv.2.conv.weight"),)
+
+
+def aliases_of(keys) -> dict:
+    """{alias key: canonical key} for the checkpoint keys that duplicate another key."""
+    out = {}
+    for k in keys:
+        for alias, canonical in ALIAS_SUFFIXES:
+            if k.endswith(alias):
+                out[k] = k[: -len(alias)] + canonical
+    return out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,13 +93,14 @@ def _format_problems(source, missing, unmapped, misshaped) -> str:
     return "\n".join(lines)
 
 
-def check(entries: list[Entry], nnx_shapes: dict, ckpt_shapes: dict, source: str = "<state dict>",
-          aliases: dict | None = None) -> dict:
+def check(entries: list[Entry], nnx_shapes: dict, ckpt_shapes: dict, source: str = "<state dict>") -> dict:
     """Shape-check a mapping; returns {"skipped": [...], "unmapped": [...], "missing": [...], "misshaped": [...]}.
 
-    `aliases` maps extra checkpoint keys onto the key they duplicate (they count as mapped).
+    Alias keys (ALIAS_SUFFIXES) count as mapped when the key they duplicate is.
     """
-    aliases = aliases or {}
+    aliases = aliases_of(ckpt_shapes)
+    for alias, canonical in aliases.items():  # the alias stands in for a canonical key it duplicates
+        ckpt_shapes = {canonical: ckpt_shapes[alias], **ckpt_shapes}
     used = {e.key for e in entries}
     missing = [e.key for e in entries if e.key not in ckpt_shapes]
     misshaped = [(e.key, tuple(ckpt_shapes[e.key]), torch_shape(e, nnx_shapes[e.path])) for e in entries
@@ -98,19 +112,21 @@ def check(entries: list[Entry], nnx_shapes: dict, ckpt_shapes: dict, source: str
 
 
 def convert(module_abstract: nnx.Module, state_dict, *, strict: bool = True, dtype=np.float32,
-            progress: bool = True, aliases: dict | None = None):
+            progress: bool = True):
     """Official state dict -> (pure nested dict of numpy arrays for `module_abstract`, report)."""
     from tqdm import tqdm
 
     entries = mapping(module_abstract)
     flat = dict(nnx.to_flat_state(nnx.state(module_abstract, nnx.Variable)))
     nnx_shapes = {p: tuple(v.shape) for p, v in flat.items()}
-    report = check(entries, nnx_shapes, dict(state_dict.shapes), state_dict.source, aliases)
+    report = check(entries, nnx_shapes, dict(state_dict.shapes), state_dict.source)
+    read_from = {canonical: alias for alias, canonical in aliases_of(state_dict.keys()).items()}
     if report["misshaped"] or (strict and (report["missing"] or report["unmapped"])):
         raise CheckpointMismatchError(_format_problems(state_dict.source, report["missing"], report["unmapped"],
                                                        report["misshaped"]))
     arrays = {}
     for e in tqdm(entries, desc="converting", unit="tensor", disable=not progress, leave=False):
-        if e.key in state_dict:
-            arrays[e.path] = np.asarray(_TRANSFORMS[e.transform](state_dict.get(e.key)), dtype=dtype)
+        key = read_from.get(e.key, e.key)
+        if key in state_dict:
+            arrays[e.path] = np.asarray(_TRANSFORMS[e.transform](state_dict.get(key)), dtype=dtype)
     return arrays, report

@@ -45,6 +45,7 @@ class Aggregator(nnx.Module):
         self.patch_size = cfg.patch_size
         self.patch_start_idx = 1 + a.num_register_tokens
         self.kept_layers = cfg.kept_layers
+        self.is_ttt = cfg.mixer.kind == "ttt"
 
     def normalize(self, images_bs3hw):
         """[0, 1] images [b, s, 3, H, W] -> ImageNet-normalised channels-last [b, s, H, W, 3]."""
@@ -73,18 +74,43 @@ class Aggregator(nnx.Module):
         return self.frame_blocks[i](tokens_bspc.reshape(b * s, p, c), pos).reshape(b, s, p, c)
 
     def global_block(self, i: int, tokens_bspc, pos_p2, **mixer_kw):
+        """Global block i over all views' tokens; returns tokens, or (tokens, fast weights) for a TTT mixer."""
         b, s, p, c = tokens_bspc.shape
         pos = jnp.broadcast_to(jnp.tile(pos_p2, (s, 1)), (b, s * p, 2))
-        return self.global_blocks[i](tokens_bspc.reshape(b, s * p, c), pos, **mixer_kw).reshape(b, s, p, c)
+        out = self.global_blocks[i](tokens_bspc.reshape(b, s * p, c), pos, **mixer_kw)
+        out, aux = out if isinstance(out, tuple) else (out, None)
+        out = out.reshape(b, s, p, c)
+        return out if aux is None else (out, aux)
 
-    def __call__(self, images_bs3hw, first_view: bool = True, **mixer_kw):
-        """-> {layer index: [b, s, P, 2C] = concat(frame out, global out)} for the kept layers only."""
+    def mixer_kwargs(self, i: int, shape, grid_hw, *, ttt_steps=1, view_mask=None, fast_weights=None, grad_reduce=None,
+                     return_weights=False) -> dict:
+        """Keyword arguments of global mixer i for tokens of `shape` [b, s, P, C] on an h×w patch grid."""
+        b, s, p, _ = shape
+        kw = {}
+        if view_mask is not None:
+            kw["token_mask"] = jnp.repeat(view_mask, p, axis=1)  # [b, s·P]
+        if self.is_ttt:
+            kw.update(grid=(s, *grid_hw, self.patch_start_idx), ttt_steps=ttt_steps, grad_reduce=grad_reduce,
+                      fast_weights=None if fast_weights is None else fast_weights[i], return_weights=return_weights)
+        return kw
+
+    def __call__(self, images_bs3hw, first_view: bool = True, **opts):
+        """-> {layer: [b, s, P, 2C] = concat(frame out, global out)} for the kept layers only, plus the
+        per-layer fitted fast weights (a list, empty for softmax mixers).
+
+        opts: ttt_steps, view_mask [b, s] (1 real, 0 padding), fast_weights (frozen, per layer),
+        grad_reduce (cross-device sum of TTT gradients), return_weights.
+        """
         tokens, pos = self.embed(images_bs3hw, first_view)
-        out = {}
+        grid_hw = tuple(d // self.patch_size for d in images_bs3hw.shape[-2:])
+        out, weights = {}, []
         for i in range(len(self.frame_blocks)):
             tokens = self.frame_block(i, tokens, pos)
             frame_out = tokens
-            tokens = self.global_block(i, tokens, pos, **mixer_kw)
+            res = self.global_block(i, tokens, pos, **self.mixer_kwargs(i, tokens.shape, grid_hw, **opts))
+            tokens, w = res if isinstance(res, tuple) else (res, None)
+            if w is not None:
+                weights.append(w)
             if i in self.kept_layers:
                 out[i] = jnp.concatenate([frame_out, tokens], axis=-1)
-        return out
+        return out, weights

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import jax.numpy as jnp
 from flax import nnx
 
 from ..ops.attention import entropy_scale, sdpa
@@ -35,17 +36,18 @@ class Attention(nnx.Module):
         qkv = self.qkv(x_bnd).reshape(b, n, 3, self.num_heads, d // self.num_heads)
         return qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
 
-    def __call__(self, x_bnd, pos_bn2=None):
+    def __call__(self, x_bnd, pos_bn2=None, token_mask=None):
+        """token_mask [b, n] (1 = real): padded tokens are excluded as keys (their own outputs are dropped)."""
         b, n, d = x_bnd.shape
         q, k, v = self.qkv_heads(x_bnd)
         if self.qk_norm:
             q, k = self.q_norm(q), self.k_norm(k)
         if self.rope_freq is not None and pos_bn2 is not None:
             q, k = rope_2d(q, pos_bn2, self.rope_freq), rope_2d(k, pos_bn2, self.rope_freq)
-        scale = 1.0 / math.sqrt(d // self.num_heads)
-        if self.entropy_ref:
-            scale *= entropy_scale(n, self.entropy_ref)
-        o = sdpa(q, k, v, scale=scale, dtype=self.dtype)
+        if self.entropy_ref:  # per-sequence factor on q: the real token count decides, not the padding
+            n_real = n if token_mask is None else jnp.sum(token_mask, axis=-1).astype(q.dtype)
+            q = q * jnp.reshape(entropy_scale(n_real, self.entropy_ref), (-1, 1, 1, 1)).astype(q.dtype)
+        o = sdpa(q, k, v, scale=1.0 / math.sqrt(d // self.num_heads), dtype=self.dtype, key_mask=token_mask)
         return self.proj(o.reshape(b, n, d))
 
 
@@ -62,5 +64,9 @@ class Block(nnx.Module):
         self.ls2 = LayerScale(dim, init_values, prec)
 
     def __call__(self, x, pos=None, **mixer_kw):
-        x = x + self.ls1(self.attn(self.norm1(x), pos, **mixer_kw))
-        return x + self.ls2(self.mlp(self.norm2(x)))
+        """-> x, or (x, aux) when the mixer returns (out, aux) (a TTT layer returning its fast weights)."""
+        y = self.attn(self.norm1(x), pos, **mixer_kw)
+        y, aux = y if isinstance(y, tuple) else (y, None)
+        x = x + self.ls1(y)
+        x = x + self.ls2(self.mlp(self.norm2(x)))
+        return x if aux is None else (x, aux)

@@ -29,8 +29,11 @@ class CameraHead(nnx.Module):
         self.adaln_norm = layer_norm(c, 1e-6, prec, rngs, affine=False)
         self.pose_branch = Mlp(c, c // 2, POSE_DIM, prec, rngs)
 
-    def __call__(self, cam_tokens_bsc, num_iterations: int | None = None):
-        """Camera tokens of the last layer [b, s, 2C] -> list of activated pose encodings [b, s, 9]."""
+    def __call__(self, cam_tokens_bsc, num_iterations: int | None = None, view_mask=None):
+        """Camera tokens of the last layer [b, s, 2C] -> list of activated pose encodings [b, s, 9].
+
+        view_mask [b, s] (1 real, 0 padding) keeps padded views out of the trunk's attention.
+        """
         cfg = self.cfg
         b, s, _ = cam_tokens_bsc.shape
         tokens = self.token_norm(cam_tokens_bsc)
@@ -42,7 +45,7 @@ class CameraHead(nnx.Module):
             shift, scale, gate = jnp.split(self.poseLN_modulation["1"](jax.nn.silu(self.embed_pose(inp))), 3, -1)
             h = gate * (self.adaln_norm(tokens) * (1 + scale) + shift) + tokens
             for blk in self.trunk:  # softmax attention across the s views
-                h = blk(h)
+                h = blk(h, token_mask=view_mask)
             delta = self.pose_branch(self.trunk_norm(h))
             pred = delta if pred is None else pred + delta
             outs.append(activate_pose(pred, cfg.trans_act, cfg.quat_act, cfg.fl_act))

@@ -7,6 +7,7 @@ from flax import nnx
 from ..config import AggregatorConfig, MixerConfig
 from .blocks import Attention
 from .layers import Precision
+from .ttt_attention import FastWeightAttention
 
 
 def make_global_mixer(agg: AggregatorConfig, mixer: MixerConfig, prec: Precision, rngs: nnx.Rngs) -> nnx.Module:
@@ -16,4 +17,6 @@ def make_global_mixer(agg: AggregatorConfig, mixer: MixerConfig, prec: Precision
     if mixer.kind == "softmax_entropy":
         return Attention(agg.embed_dim, agg.num_heads, prec, rngs, qk_norm=agg.qk_norm,
                          entropy_ref=mixer.entropy_ref_tokens, **common)
-    raise NotImplementedError(f"global mixer {mixer.kind!r} is not available yet")
+    if mixer.kind == "ttt":
+        return FastWeightAttention(agg, mixer, prec, rngs)
+    raise ValueError(f"unknown global mixer {mixer.kind!r}")

@@ -26,8 +26,8 @@ class VGGT(nnx.Module):
         if cfg.point_head:
             self.point_head = DPTHead(cfg.point_head, heads, rngs)
 
-    def heads(self, layers: dict, hw: tuple[int, int], frames_chunk: int = 8,
-              cam_tokens=None) -> dict:
+    def heads(self, layers: dict, hw: tuple[int, int], frames_chunk: int = 8, cam_tokens=None,
+              view_mask=None) -> dict:
         """Predictions from the kept aggregator layers; `cam_tokens` overrides the camera head's input."""
         cfg, out = self.config, {}
         pdt = self.aggregator.camera_token[...].dtype
@@ -35,7 +35,7 @@ class VGGT(nnx.Module):
         psi = self.aggregator.patch_start_idx
         if cfg.camera_head:
             cam = layers[cfg.aggregator.depth - 1][:, :, 0] if cam_tokens is None else cam_tokens
-            pose_list = self.camera_head(cam)
+            pose_list = self.camera_head(cam, view_mask=view_mask)
             out["pose_enc"], out["pose_enc_list"] = pose_list[-1], pose_list
         if cfg.depth_head:
             out["depth"], out["depth_conf"] = self.depth_head(layers, hw, psi, frames_chunk)
@@ -43,6 +43,7 @@ class VGGT(nnx.Module):
             out["world_points"], out["world_points_conf"] = self.point_head(layers, hw, psi, frames_chunk)
         return out
 
-    def __call__(self, images_bs3hw, frames_chunk: int = 8, **mixer_kw) -> dict:
-        layers = self.aggregator(images_bs3hw, **mixer_kw)
-        return self.heads(layers, images_bs3hw.shape[-2:], frames_chunk)
+    def __call__(self, images_bs3hw, frames_chunk: int = 8, **opts) -> dict:
+        """opts: ttt_steps, view_mask, grad_reduce (see Aggregator)."""
+        layers, _ = self.aggregator(images_bs3hw, **opts)
+        return self.heads(layers, images_bs3hw.shape[-2:], frames_chunk, view_mask=opts.get("view_mask"))
