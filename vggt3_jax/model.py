@@ -16,6 +16,7 @@ from .checkpoints.convert import CheckpointMismatchError, check, convert, mappin
 from .checkpoints.readers import hub_config, read_state_dict
 from .config import DTYPES, ModelConfig, preset, resolve_config
 from .nn.layers import KeyStream
+from .ops.ttt import resolve_steps
 from .nn.vggt import VGGT
 
 AUTO_PRESETS = ("vggt_1b", "vggt3_1b", "tiny", "tiny_ttt")  # tried in order when a weights file comes without a config
@@ -43,9 +44,9 @@ def _check_dtype(dtype: str):
                          "(or run inside `with jax.enable_x64(True):`)")
 
 
-@functools.partial(jax.jit, static_argnames=("graphdef", "frames_chunk"))
-def _forward(graphdef, state, images, frames_chunk: int):
-    return nnx.merge(graphdef, state)(images, frames_chunk=frames_chunk)
+@functools.partial(jax.jit, static_argnames=("graphdef", "frames_chunk", "ttt_steps"))
+def _forward(graphdef, state, images, frames_chunk: int, ttt_steps: int = 2, view_mask=None):
+    return nnx.merge(graphdef, state)(images, frames_chunk=frames_chunk, ttt_steps=ttt_steps, view_mask=view_mask)
 
 
 class Model:
@@ -75,17 +76,37 @@ class Model:
         new.config, new.graphdef, new.state = cfg, graphdef, state
         return new
 
-    def __call__(self, images, *, frames_chunk: int = 8) -> dict:
+    def __call__(self, images, *, ttt_steps: int | str = 2, frames_chunk: int = 8, view_mask=None) -> dict:
         """images [S,3,H,W] or [B,S,3,H,W], float in [0, 1], H and W multiples of the patch size.
 
+        ttt_steps (TTT mixers only): inner steps, 1 | 2 (default, the official inference setting) |
+        "auto" (2 + S//1000). frames_chunk: views per DPT-head chunk (memory only). view_mask [B,S]
+        (1 real, 0 padding; view 0 must be real): padded views influence no real view; drop their outputs.
         Returns the official keys: pose_enc [B,S,9], pose_enc_list (4 × [B,S,9]), depth [B,S,H,W,1],
         depth_conf [B,S,H,W], world_points [B,S,H,W,3], world_points_conf [B,S,H,W], images.
         """
         images = validate_images(images, self.config.patch_size)
+        steps = resolve_steps(ttt_steps, images.shape[1])
+        if view_mask is not None:
+            view_mask = jnp.asarray(view_mask, jnp.float32)
+            if view_mask.shape != images.shape[:2]:
+                raise ValueError(f"view_mask must be [B,S] = {tuple(images.shape[:2])}; got {view_mask.shape}")
         with jax.default_matmul_precision(self.precision):
-            out = _forward(self.graphdef, self.state, images, frames_chunk)
+            out = _forward(self.graphdef, self.state, images, frames_chunk, steps, view_mask)
         out["images"] = images
         return out
+
+    def map(self, images, *, ttt_steps: int | str = 2, frames_chunk: int = 8):
+        """Fit the fast weights of every TTT layer on `images`: a Scene that `query` localizes against."""
+        from .localization import map_scene
+
+        return map_scene(self, images, ttt_steps=ttt_steps, frames_chunk=frames_chunk)
+
+    def query(self, scene, images, *, frames_chunk: int = 8) -> dict:
+        """Poses (in the scene's frame), depth and points of new images with the scene's frozen fast weights."""
+        from .localization import query_scene
+
+        return query_scene(self, scene, images, frames_chunk=frames_chunk)
 
     def save(self, path: str, overwrite: bool = False) -> str:
         """Save parameters (orbax) and config; `load_model(path)` reads it back."""
