@@ -6,15 +6,23 @@
 """
 
 from .config import ModelConfig, list_presets, preset, resolve_config
+from .localization import Scene
 from .model import Model, build_model, load_model
 from .ops.geometry import (closed_form_inverse_se3, extri_intri_to_pose_encoding, pose_encoding_to_extri_intri,
                            unproject_depth_map_to_point_map)
 
 __all__ = [
-    "ModelConfig", "Model", "build_model", "load_model", "preset", "list_presets", "resolve_config",
+    "ModelConfig", "Model", "Scene", "build_model", "load_model", "linearize", "preset", "list_presets", "resolve_config",
     "pose_encoding_to_extri_intri", "extri_intri_to_pose_encoding", "unproject_depth_map_to_point_map",
     "closed_form_inverse_se3", "with_geometry",
 ]
+
+
+def linearize(source, config=None, *, seed: int = 0, dtype: str = "float32") -> Model:
+    """A VGG-T³ Model initialised from a VGGT Model or checkpoint (see vggt3_jax.linearize)."""
+    from .linearize import linearize as _linearize
+
+    return _linearize(source, config, seed=seed, dtype=dtype)
 
 
 def with_geometry(preds: dict) -> dict:
