@@ -8,6 +8,7 @@ tokens, so query poses come out in the mapping's frame (view 0 of the map is the
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import json
@@ -18,7 +19,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
 
+from . import parallel
 from .ops.ttt import FastWeights, resolve_steps
 
 SCENE_FORMAT = 1
@@ -79,12 +83,17 @@ class Scene:
                    tuple(meta["image_size"]), meta["ttt_steps"])
 
 
-@functools.partial(jax.jit, static_argnames=("graphdef", "frames_chunk", "ttt_steps"))
-def _map(graphdef, state, images, frames_chunk: int, ttt_steps: int):
-    model = nnx.merge(graphdef, state)
-    layers, weights = model.aggregator(images, ttt_steps=ttt_steps, return_weights=True)
-    preds = model.heads(layers, images.shape[-2:], frames_chunk)
-    return preds, weights, layers[model.config.aggregator.depth - 1][:, :, 0], layers
+def _mesh_ctx(mesh):
+    return parallel.use_mesh(mesh) if mesh is not None else contextlib.nullcontext()
+
+
+@functools.partial(jax.jit, static_argnames=("graphdef", "frames_chunk", "ttt_steps", "mesh"))
+def _map(graphdef, state, images, view_mask, frames_chunk: int, ttt_steps: int, mesh=None):
+    with _mesh_ctx(mesh):
+        model = nnx.merge(graphdef, state)
+        layers, weights = model.aggregator(images, ttt_steps=ttt_steps, return_weights=True, view_mask=view_mask)
+        preds = model.heads(layers, images.shape[-2:], frames_chunk, view_mask=view_mask)
+        return preds, weights, layers[model.config.aggregator.depth - 1][:, :, 0], layers
 
 
 @functools.partial(jax.jit, static_argnames=("graphdef", "frames_chunk"))
@@ -106,16 +115,26 @@ def _require_ttt(model):
                          f"{model.config.mixer.kind!r}")
 
 
-def map_scene(model, images, *, ttt_steps=2, frames_chunk=8, return_internals: bool = False):
+def map_scene(model, images, *, ttt_steps=2, frames_chunk=8, mesh=None, return_internals: bool = False):
+    """Fit on `images`; with `mesh`, the mapping views are sharded (padded with masked views) over devices."""
     from .model import validate_images
 
     _require_ttt(model)
     images = validate_images(images, model.config.patch_size)
-    steps = resolve_steps(ttt_steps, images.shape[1])
+    s = images.shape[1]
+    steps = resolve_steps(ttt_steps, s)
+    padded, mask = parallel.pad_views(images, None, parallel.padded_views(s, mesh))
+    state = model.state
+    if mesh is not None:
+        spec = NamedSharding(mesh, P("data", "views"))
+        padded, mask = parallel.global_array(padded, spec), parallel.global_array(mask, spec)
+        state = parallel.replicate(state, mesh)
     with jax.default_matmul_precision(model.precision):
-        preds, weights, cam, layers = _map(model.graphdef, model.state, images, frames_chunk, steps)
-    scene = Scene(list(weights), cam, preds["pose_enc"], model.config.to_dict(), tuple(images.shape[-2:]), steps)
-    return (scene, preds, layers) if return_internals else scene
+        preds, weights, cam, layers = _map(model.graphdef, state, padded, mask, frames_chunk, steps, mesh)
+    preds = {k: [a[:, :s] for a in v] if isinstance(v, list) else v[:, :s] for k, v in preds.items()}
+    scene = Scene(list(weights), cam[:, :s], preds["pose_enc"], model.config.to_dict(), tuple(images.shape[-2:]),
+                  steps)
+    return (scene, preds, {i: t[:, :s] for i, t in layers.items()}) if return_internals else scene
 
 
 def query_scene(model, scene: Scene, images, *, frames_chunk=8, return_internals: bool = False):

@@ -11,6 +11,10 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from . import parallel
 from .checkpoints import saved
 from .checkpoints.convert import CheckpointMismatchError, check, convert, mapping
 from .checkpoints.readers import hub_config, read_state_dict
@@ -49,6 +53,14 @@ def _forward(graphdef, state, images, frames_chunk: int, ttt_steps: int = 2, vie
     return nnx.merge(graphdef, state)(images, frames_chunk=frames_chunk, ttt_steps=ttt_steps, view_mask=view_mask)
 
 
+@functools.partial(jax.jit, static_argnames=("graphdef", "frames_chunk", "ttt_steps", "mesh"))
+def _sharded_forward(graphdef, state, images, view_mask, frames_chunk: int, ttt_steps: int, mesh):
+    with parallel.use_mesh(mesh):
+        out = nnx.merge(graphdef, state)(images, frames_chunk=frames_chunk, ttt_steps=ttt_steps,
+                                         view_mask=view_mask)
+        return parallel.constrain_outputs(out)
+
+
 class Model:
     """A VGGT / VGG-T³ network as (graphdef, state) plus its config; call it on images."""
 
@@ -76,12 +88,17 @@ class Model:
         new.config, new.graphdef, new.state = cfg, graphdef, state
         return new
 
-    def __call__(self, images, *, ttt_steps: int | str = 2, frames_chunk: int = 8, view_mask=None) -> dict:
+    def __call__(self, images, *, ttt_steps: int | str = 2, frames_chunk: int = 8, view_mask=None,
+                 mesh=None, stream_chunk: int | None = None) -> dict:
         """images [S,3,H,W] or [B,S,3,H,W], float in [0, 1], H and W multiples of the patch size.
 
         ttt_steps (TTT mixers only): inner steps, 1 | 2 (default, the official inference setting) |
         "auto" (2 + S//1000). frames_chunk: views per DPT-head chunk (memory only). view_mask [B,S]
         (1 real, 0 padding; view 0 must be real): padded views influence no real view; drop their outputs.
+        mesh: a (data, views) mesh (`vggt3_jax.make_mesh`): views are sharded over devices, padded with
+        masked views to a multiple of the views axis; outputs are sharded jax Arrays (see `gather`).
+        stream_chunk: stream the views through the device(s) in minibatches of this many views per
+        device (TTT models): device memory is set by the minibatch, not by S.
         Returns the official keys: pose_enc [B,S,9], pose_enc_list (4 × [B,S,9]), depth [B,S,H,W,1],
         depth_conf [B,S,H,W], world_points [B,S,H,W,3], world_points_conf [B,S,H,W], images.
         """
@@ -91,16 +108,41 @@ class Model:
             view_mask = jnp.asarray(view_mask, jnp.float32)
             if view_mask.shape != images.shape[:2]:
                 raise ValueError(f"view_mask must be [B,S] = {tuple(images.shape[:2])}; got {view_mask.shape}")
+        if stream_chunk is not None:
+            from .streaming import stream_forward
+
+            with jax.default_matmul_precision(self.precision):
+                out = stream_forward(self, images, chunk=stream_chunk, ttt_steps=steps, view_mask=view_mask,
+                                     frames_chunk=frames_chunk, mesh=mesh)
+            out["images"] = images
+            return out
+        if mesh is not None:
+            return self._sharded(images, view_mask, frames_chunk, steps, mesh)
         with jax.default_matmul_precision(self.precision):
             out = _forward(self.graphdef, self.state, images, frames_chunk, steps, view_mask)
         out["images"] = images
         return out
 
-    def map(self, images, *, ttt_steps: int | str = 2, frames_chunk: int = 8):
+    def _sharded(self, images, view_mask, frames_chunk: int, steps: int, mesh) -> dict:
+        b, s = images.shape[:2]
+        if b % mesh.shape["data"]:
+            raise ValueError(f"batch {b} does not split over the mesh's data axis ({mesh.shape['data']})")
+        padded, mask = parallel.pad_views(images, view_mask, parallel.padded_views(s, mesh))
+        spec = NamedSharding(mesh, P("data", "views"))
+        if getattr(self, "_placed", (None,))[0] is not mesh:  # weights replicated once per mesh
+            self._placed = (mesh, parallel.replicate(self.state, mesh))
+        with jax.default_matmul_precision(self.precision):
+            out = _sharded_forward(self.graphdef, self._placed[1], parallel.global_array(padded, spec),
+                                   parallel.global_array(mask, spec), frames_chunk, steps, mesh)
+        out = {k: [a[:, :s] for a in v] if isinstance(v, list) else v[:, :s] for k, v in out.items()}
+        out["images"] = images
+        return out
+
+    def map(self, images, *, ttt_steps: int | str = 2, frames_chunk: int = 8, mesh=None):
         """Fit the fast weights of every TTT layer on `images`: a Scene that `query` localizes against."""
         from .localization import map_scene
 
-        return map_scene(self, images, ttt_steps=ttt_steps, frames_chunk=frames_chunk)
+        return map_scene(self, images, ttt_steps=ttt_steps, frames_chunk=frames_chunk, mesh=mesh)
 
     def query(self, scene, images, *, frames_chunk: int = 8) -> dict:
         """Poses (in the scene's frame), depth and points of new images with the scene's frozen fast weights."""

@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from .. import parallel
 from ..config import ModelConfig
 from ..ops.rope import patch_positions
 from .blocks import Attention, Block
@@ -16,6 +17,7 @@ from .mixers import make_global_mixer
 # ImageNet statistics; float32 values as the official (non-persistent) buffers hold them
 _RESNET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 _RESNET_STD = np.array([0.229, 0.224, 0.225], np.float32)
+_TOKENS = ("batch", "views", None, None)  # logical axes of [b, s, P, C] token tensors
 
 
 def special_tokens(tok_12xc, b: int, s: int, first_view: bool = True):
@@ -64,14 +66,15 @@ class Aggregator(nnx.Module):
         patches = patches.reshape(b, s, *patches.shape[1:]).astype(self.camera_token[...].dtype)
         cam = special_tokens(self.camera_token[...], b, s, first_view)
         reg = special_tokens(self.register_token[...], b, s, first_view)
-        tokens = jnp.concatenate([cam, reg, patches], axis=2)
+        tokens = parallel.constrain(jnp.concatenate([cam, reg, patches], axis=2), *_TOKENS)
         pos = patch_positions(hh // self.patch_size, ww // self.patch_size, self.patch_start_idx)
         return tokens, pos
 
     def frame_block(self, i: int, tokens_bspc, pos_p2):
         b, s, p, c = tokens_bspc.shape
         pos = jnp.broadcast_to(pos_p2, (b * s, p, 2))
-        return self.frame_blocks[i](tokens_bspc.reshape(b * s, p, c), pos).reshape(b, s, p, c)
+        out = self.frame_blocks[i](tokens_bspc.reshape(b * s, p, c), pos).reshape(b, s, p, c)
+        return parallel.constrain(out, *_TOKENS)
 
     def global_block(self, i: int, tokens_bspc, pos_p2, **mixer_kw):
         """Global block i over all views' tokens; returns tokens, or (tokens, fast weights) for a TTT mixer."""
@@ -79,7 +82,7 @@ class Aggregator(nnx.Module):
         pos = jnp.broadcast_to(jnp.tile(pos_p2, (s, 1)), (b, s * p, 2))
         out = self.global_blocks[i](tokens_bspc.reshape(b, s * p, c), pos, **mixer_kw)
         out, aux = out if isinstance(out, tuple) else (out, None)
-        out = out.reshape(b, s, p, c)
+        out = parallel.constrain(out.reshape(b, s, p, c), *_TOKENS)
         return out if aux is None else (out, aux)
 
     def mixer_kwargs(self, i: int, shape, grid_hw, *, ttt_steps=1, view_mask=None, fast_weights=None, grad_reduce=None,

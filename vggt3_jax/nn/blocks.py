@@ -67,6 +67,10 @@ class Block(nnx.Module):
         """-> x, or (x, aux) when the mixer returns (out, aux) (a TTT layer returning its fast weights)."""
         y = self.attn(self.norm1(x), pos, **mixer_kw)
         y, aux = y if isinstance(y, tuple) else (y, None)
-        x = x + self.ls1(y)
-        x = x + self.ls2(self.mlp(self.norm2(x)))
+        x = self.finish(x, y)
         return x if aux is None else (x, aux)
+
+    def finish(self, x, mixer_out):
+        """The rest of the block once the token mixer has run on norm1(x)."""
+        x = x + self.ls1(mixer_out)
+        return x + self.ls2(self.mlp(self.norm2(x)))

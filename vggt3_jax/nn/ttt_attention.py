@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from .. import parallel
 from ..config import AggregatorConfig, MixerConfig
 from ..ops import ttt
 from ..ops.rope import rope_2d
@@ -100,12 +101,39 @@ class FastWeightAttention(nnx.Module):
         """Fit the fast weights on all tokens (unless `fast_weights` are given, frozen) and apply them to q.
 
         token_mask [b, n] (1 real, 0 padding) zeroes padded tokens' rates: they add exactly nothing to G.
+        Under an active mesh (vggt3_jax.parallel) each device fits on its own views and the gradients
+        are summed across devices before Newton–Schulz.
         """
+        if parallel.current() is not None and grad_reduce is None:
+            out, w = self._sharded(x_bnd, pos_bn2, grid, ttt_steps, token_mask, fast_weights)
+        else:
+            out, w = self.local(x_bnd, pos_bn2, grid, ttt_steps, token_mask, fast_weights, grad_reduce)
+        return (out, w) if return_weights else out
+
+    def local(self, x_bnd, pos_bn2, grid, ttt_steps, token_mask=None, fast_weights=None, grad_reduce=None):
         q, k, v, rates = self.project(x_bnd, pos_bn2, grid)
         if token_mask is not None:
             rates = ttt.Rates(*(r * token_mask[..., None].astype(r.dtype) for r in rates))
         if fast_weights is None:
             w0 = self.initial_weights(x_bnd.shape[0], q.dtype)
             fast_weights = ttt.fit(w0, k, v, rates, ttt_steps, grad_reduce, **self.update_kw())
-        out = self.output(fast_weights, q)
-        return (out, fast_weights) if return_weights else out
+        return self.output(fast_weights, q), fast_weights
+
+    def _sharded(self, x_bnd, pos_bn2, grid, ttt_steps, token_mask, fast_weights):
+        ctx = parallel.current()
+        if grid[0] % ctx.views:
+            raise ValueError(f"{grid[0]} views do not split over {ctx.views} devices (pad them first)")
+        local_grid = (grid[0] // ctx.views, *grid[1:])
+        mask = jnp.ones(x_bnd.shape[:2], x_bnd.dtype) if token_mask is None else token_mask
+        tok, w_names = ("batch", "views", None), ("batch", None, None, None)
+        frozen = () if fast_weights is None else tuple(fast_weights)
+
+        def fn(mod, x, pos, m, *fw):
+            out, w = mod.local(x, pos, local_grid, ttt_steps, m, ttt.FastWeights(*fw) if fw else None,
+                               parallel.psum_views)
+            return (out, *w)
+
+        out, *w = parallel.shard_module_call(self, fn, (x_bnd, pos_bn2, mask, *frozen),
+                                             (tok, tok, ("batch", "views"), *(w_names,) * len(frozen)),
+                                             (tok, w_names, w_names, w_names))
+        return out, ttt.FastWeights(*w)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from flax import nnx
 
+from .. import parallel
 from ..config import ModelConfig
 from .aggregator import Aggregator
 from .camera_head import CameraHead
@@ -38,12 +39,26 @@ class VGGT(nnx.Module):
             pose_list = self.camera_head(cam, view_mask=view_mask)
             out["pose_enc"], out["pose_enc_list"] = pose_list[-1], pose_list
         if cfg.depth_head:
-            out["depth"], out["depth_conf"] = self.depth_head(layers, hw, psi, frames_chunk)
+            out["depth"], out["depth_conf"] = _dpt(self.depth_head, layers, hw, psi, frames_chunk)
         if cfg.point_head:
-            out["world_points"], out["world_points_conf"] = self.point_head(layers, hw, psi, frames_chunk)
+            out["world_points"], out["world_points_conf"] = _dpt(self.point_head, layers, hw, psi, frames_chunk)
         return out
 
     def __call__(self, images_bs3hw, frames_chunk: int = 8, **opts) -> dict:
         """opts: ttt_steps, view_mask, grad_reduce (see Aggregator)."""
         layers, _ = self.aggregator(images_bs3hw, **opts)
         return self.heads(layers, images_bs3hw.shape[-2:], frames_chunk, view_mask=opts.get("view_mask"))
+
+
+def _dpt(head: DPTHead, layers: dict, hw, psi: int, frames_chunk: int):
+    """A DPT head; under a mesh each device runs it on its own views (frames are independent)."""
+    if parallel.current() is None:
+        return head(layers, hw, psi, frames_chunk)
+    idx = head.cfg.intermediate_layer_idx
+    tok = ("batch", "views", None, None)
+
+    def fn(h, *ls):
+        return h(dict(zip(idx, ls)), hw, psi, frames_chunk)
+
+    return parallel.shard_module_call(head, fn, tuple(layers[i] for i in idx), (tok,) * len(idx),
+                                      (("batch", "views", None, None, None), tok))
