@@ -188,3 +188,38 @@ def _heads(module, kept, mask, spans, hw, frames_chunk, host, mesh, s):
     out = {k: [a[:, :s] for a in v] if isinstance(v, list) else v[:, :s] for k, v in out.items()}
     return out
 
+
+
+def _bytes(compiled) -> int:
+    m = compiled.memory_analysis()
+    return int(m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes - m.alias_size_in_bytes)
+
+
+def device_bytes(model, images_shape, *, chunk: int, frames_chunk: int = 8) -> int:
+    """XLA's peak device memory of the largest streamed step (one minibatch of `chunk` views), in bytes.
+
+    Weights, the minibatch's inputs/outputs and temporaries; independent of the total view count.
+    """
+    cfg, module = model.config, model.module
+    agg = module.aggregator
+    b, _, _, hh, ww = images_shape
+    grid = (hh // cfg.patch_size, ww // cfg.patch_size, agg.patch_start_idx)
+    p, c = grid[2] + grid[0] * grid[1], cfg.aggregator.embed_dim
+    dt = jnp.float32
+    sds = jax.ShapeDtypeStruct
+    tok, pos = sds((b, chunk, p, c), dt), sds((p, 2), jnp.int32)
+    blk = agg.global_blocks[0]
+    w = jax.eval_shape(lambda: blk.attn.initial_weights(b, dt))
+    gd, st = nnx.split(agg)
+    fgd, fst = nnx.split(agg.frame_blocks[0])
+    bgd, bst = nnx.split(blk)
+    mgd, mst = nnx.split(module)
+    layers = {i: sds((b, chunk, p, 2 * c), dt) for i in agg.kept_layers}
+    steps = [
+        _embed.lower(gd, st, sds((b, chunk, 3, hh, ww), dt), True, None),
+        _frame.lower(fgd, fst, tok, pos, None),
+        _grad.lower(bgd, bst, tok, pos, sds((b, chunk), dt), w, grid, None),
+        _apply.lower(bgd, bst, tok, pos, w, grid, None),
+        _dpt_heads.lower(mgd, mst, layers, (hh, ww), frames_chunk, None),
+    ]
+    return max(_bytes(s.compile()) for s in steps)
