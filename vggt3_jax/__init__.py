@@ -7,12 +7,15 @@
 
 from .config import ModelConfig, list_presets, preset, resolve_config
 from .localization import Scene
+from .parallel import gather, make_mesh
+from .reconstruction import Reconstruction, reconstruct
 from .model import Model, build_model, load_model
 from .ops.geometry import (closed_form_inverse_se3, extri_intri_to_pose_encoding, pose_encoding_to_extri_intri,
                            unproject_depth_map_to_point_map)
 
 __all__ = [
-    "ModelConfig", "Model", "Scene", "build_model", "load_model", "linearize", "preset", "list_presets", "resolve_config",
+    "ModelConfig", "Model", "Scene", "build_model", "load_model", "linearize", "make_mesh", "gather",
+    "reconstruct", "Reconstruction", "preset", "list_presets", "resolve_config",
     "pose_encoding_to_extri_intri", "extri_intri_to_pose_encoding", "unproject_depth_map_to_point_map",
     "closed_form_inverse_se3", "with_geometry",
 ]

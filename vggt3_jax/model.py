@@ -80,9 +80,14 @@ class Model:
     def astype(self, dtype: str) -> "Model":
         """The same weights with another compute dtype (float32 | bfloat16 | float64)."""
         _check_dtype(dtype)
-        cfg = self.config.replace(dtype=dtype)
-        graphdef, _ = nnx.split(nnx.eval_shape(lambda: VGGT(cfg)))
-        pdt = _param_dtype(dtype)
+        return self.with_config(self.config.replace(dtype=dtype))
+
+    def with_config(self, cfg: ModelConfig) -> "Model":
+        """The same weights under a config with the same parameter tree (dtype, softmax variant)."""
+        graphdef, abstract = nnx.split(nnx.eval_shape(lambda: VGGT(cfg)))
+        if jax.tree.structure(abstract) != jax.tree.structure(self.state):
+            raise ValueError(f"config {cfg.name!r} has a different parameter tree than this model")
+        pdt = _param_dtype(cfg.dtype)
         state = jax.tree.map(lambda a: a.astype(pdt) if jnp.issubdtype(a.dtype, jnp.floating) else a, self.state)
         new = object.__new__(Model)
         new.config, new.graphdef, new.state = cfg, graphdef, state
@@ -138,11 +143,15 @@ class Model:
         out["images"] = images
         return out
 
-    def map(self, images, *, ttt_steps: int | str = 2, frames_chunk: int = 8, mesh=None):
-        """Fit the fast weights of every TTT layer on `images`: a Scene that `query` localizes against."""
+    def map(self, images, *, ttt_steps: int | str = 2, frames_chunk: int = 8, mesh=None,
+            return_predictions: bool = False):
+        """Fit the fast weights of every TTT layer on `images`: a Scene that `query` localizes against
+        (with return_predictions, also the mapping views' predictions: (scene, preds))."""
         from .localization import map_scene
 
-        return map_scene(self, images, ttt_steps=ttt_steps, frames_chunk=frames_chunk, mesh=mesh)
+        out = map_scene(self, images, ttt_steps=ttt_steps, frames_chunk=frames_chunk, mesh=mesh,
+                        return_internals=return_predictions)
+        return out[:2] if return_predictions else out
 
     def query(self, scene, images, *, frames_chunk: int = 8) -> dict:
         """Poses (in the scene's frame), depth and points of new images with the scene's frozen fast weights."""

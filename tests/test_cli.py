@@ -1,0 +1,135 @@
+"""infer.py end to end on generated photos with the tiny VGG-T³; every export re-read by its own library."""
+
+import json
+import os
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+from util import assemble_weights
+
+from vggt3_jax import cli
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory):
+    return assemble_weights("vggt3_tiny", str(tmp_path_factory.mktemp("ck") / "tiny3.safetensors"))
+
+
+@pytest.fixture(scope="module")
+def photos(tmp_path_factory):
+    d = tmp_path_factory.mktemp("photos")
+    rng = np.random.default_rng(0)
+    for i, (w, h) in enumerate([(160, 120), (120, 160), (140, 140)]):  # phone photos of mixed sizes
+        cv2.imwrite(str(d / f"img{i}.jpg"), (rng.uniform(size=(h, w, 3)) * 255).astype(np.uint8))
+    (d / "notes.txt").write_text("not an image")
+    return d
+
+
+@pytest.fixture(scope="module")
+def reconstruction(ckpt, photos, tmp_path_factory):
+    out = tmp_path_factory.mktemp("rec") / "out"
+    code = cli.main([str(photos), "--checkpoint", ckpt, "--output", str(out), "--size", "70"])
+    assert code == 0
+    return out
+
+
+def test_outputs_reread_by_their_libraries(reconstruction, photos):
+    import pycolmap
+    import trimesh
+
+    out = reconstruction
+    pred = np.load(out / "predictions.npz")
+    assert pred["depth"].shape == (3, 70, 70, 1) and pred["extrinsic"].shape == (3, 3, 4)
+    assert {"pose_enc", "world_points", "intrinsic", "world_points_from_depth", "images"} <= set(pred.files)
+    cams = json.loads((out / "cameras.json").read_text())
+    assert [v["name"] for v in cams["views"]] == ["img0.jpg", "img1.jpg", "img2.jpg"]
+    ply = trimesh.load(out / "points.ply")
+    conf = pred["depth_conf"]
+    assert 0 < len(ply.vertices) <= int((conf >= np.percentile(conf, 50)).sum())
+    assert ply.colors.shape[0] == len(ply.vertices)
+    glb = trimesh.load(out / "scene.glb")
+    assert sum(name.startswith("camera_") for name in glb.geometry) == 3
+    rec = pycolmap.Reconstruction(str(out / "sparse"))
+    assert rec.num_images() == 3 and rec.num_points3D() == len(ply.vertices)
+    for img in rec.images.values():
+        cam = rec.cameras[img.camera_id]
+        view = next(v for v in cams["views"] if v["name"] == img.name)
+        h, w = view["original_size_hw"]
+        assert (cam.height, cam.width) == (h, w)  # intrinsics at the original image size
+        np.testing.assert_allclose(cam.params, np.array(view["intrinsic"])[[0, 1, 0, 1], [0, 1, 2, 2]], rtol=1e-6)
+        np.testing.assert_allclose(cam.params[2:], [w / 2, h / 2], rtol=1e-6)  # principal point: image centre
+        np.testing.assert_allclose(img.cam_from_world().matrix(), np.array(view["cam_from_world"]), atol=1e-5)
+    d16 = cv2.imread(str(out / "depth" / "img1.png"), cv2.IMREAD_UNCHANGED)
+    assert d16.dtype == np.uint16
+    np.testing.assert_allclose(d16 * cams["views"][1]["depth_png_scale"], pred["depth"][1, ..., 0],
+                               rtol=1e-3, atol=2 * cams["views"][1]["depth_png_scale"])
+    assert cv2.imread(str(out / "depth" / "img1_preview.png")).shape == (70, 70, 3)
+
+
+def test_localize_and_convert(reconstruction, photos, ckpt, tmp_path, capsys):
+    code = cli.main(["localize", str(photos / "img2.jpg"), "--scene", str(reconstruction), "--checkpoint", ckpt,
+                     "--size", "70", "--output", str(tmp_path)])
+    assert code == 0 and "img2.jpg: camera centre" in capsys.readouterr().out
+    poses = json.loads((tmp_path / "poses.json").read_text())["queries"]
+    assert len(poses) == 1 and np.asarray(poses[0]["world_from_cam"]).shape == (4, 4)
+    assert cli.main(["convert", ckpt, str(tmp_path / "saved")]) == 0
+    assert cli.main([str(photos / "img0.jpg"), "--checkpoint", str(tmp_path / "saved"), "--size", "70",
+                     "--output", str(tmp_path / "one")]) == 0  # one image works too
+    assert np.load(tmp_path / "one" / "predictions.npz")["depth"].shape[0] == 1
+
+
+def _bad_cases(tmp, photos, ckpt):
+    (tmp / "empty").mkdir()
+    (tmp / "txt").mkdir()
+    (tmp / "txt" / "a.txt").write_text("x")
+    ok, buf = cv2.imencode(".jpg", np.zeros((40, 40, 3), np.uint8))
+    (tmp / "trunc.jpg").write_bytes(buf.tobytes()[:200])
+    (tmp / "fake.jpg").write_bytes(b"hello")
+    cv2.imwrite(str(tmp / "huge.png"), np.zeros((14, 20000), np.uint8))
+    (tmp / "bad.mp4").write_bytes(b"\0" * 64)
+    (tmp / "bad.safetensors").write_bytes(b"\0" * 64)
+    (tmp / "afile").write_text("x")
+    img = str(photos / "img0.jpg")
+    return [
+        ([str(tmp / "missing")], "missing: no such file or folder"),
+        ([str(tmp / "empty")], "empty: the folder is empty"),
+        ([str(tmp / "txt")], "no images found"),
+        ([str(tmp / "trunc.jpg")], "trunc.jpg: truncated JPEG"),
+        ([str(tmp / "fake.jpg")], "fake.jpg: truncated JPEG"),
+        ([str(tmp / "huge.png")], "huge.png: 20000×14 pixels; expected at most 16384"),
+        ([str(tmp / "bad.mp4")], "bad.mp4: not a readable video"),
+        ([img, "--checkpoint", str(tmp / "bad.safetensors")], "bad.safetensors: not a readable safetensors"),
+        ([img, "--checkpoint", ckpt, "--model", "vggt"], "this is a vggt3 checkpoint; --model vggt expected"),
+        ([img, "--checkpoint", ckpt, "--config", "tiny"], "does not match the model"),
+        ([img, "--output", str(tmp / "afile" / "out")], "output folder is not writable"),
+        ([img, "--size", "50"], "--size 50: expected a positive multiple of 14"),
+    ]
+
+
+def test_bad_input_table(tmp_path, photos, ckpt, capsys):
+    for argv, message in _bad_cases(tmp_path, photos, ckpt):
+        out = tmp_path / "never"
+        extra = [] if "--output" in argv else ["--output", str(out)]
+        extra += [] if "--checkpoint" in argv else ["--checkpoint", ckpt]
+        code = cli.main([*argv, *extra, "--size", "70"] if "--size" not in argv else [*argv, *extra])
+        err = capsys.readouterr().err
+        assert code == 2, (argv, err)
+        assert message in err and err.count("\n") <= 2 and "Traceback" not in err, (argv, err)
+        assert not out.exists() and not any(p.name.startswith(".never.partial") for p in tmp_path.iterdir())
+
+
+def test_real_process_exit_code_and_no_traceback(tmp_path):
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "infer.py"), str(tmp_path / "nope")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "nope: no such file or folder" in r.stderr
+
+
+def test_no_arguments_without_demo_model_is_a_clear_message(capsys, monkeypatch, tmp_path):
+    monkeypatch.setattr(cli, "DEMO_DIR", str(tmp_path / "no-demo"))
+    assert cli.main([]) == 2
+    assert "no images given and no bundled example scene" in capsys.readouterr().err

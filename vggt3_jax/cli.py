@@ -1,0 +1,224 @@
+"""`python infer.py`: reconstruct (default), localize, convert, view.
+
+Bad input (paths, images, checkpoints, output folders) ends with one line on stderr naming the
+culprit and what was expected, exit code 2, no traceback and no partial outputs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import sys
+import time
+import warnings
+
+COMMANDS = ("reconstruct", "localize", "convert", "view")
+DEMO_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "demo")
+
+
+class UsageError(ValueError):
+    pass
+
+
+def _add_model_args(p):
+    p.add_argument("--checkpoint", help="weights file (.safetensors/.pt), Hugging Face folder or saved model "
+                                        "(default: the bundled demo model)")
+    p.add_argument("--config", help="preset name or JSON file (as load_model takes it)")
+    p.add_argument("--model", choices=["vggt", "vggt3", "auto"], default="auto",
+                   help="the kind of model the checkpoint must be (default: whatever it is)")
+    p.add_argument("--mixer", choices=["softmax", "softmax_entropy", "ttt"],
+                   help="global mixer (softmax_entropy: VGGT with entropy-scaled attention)")
+    p.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32")
+    p.add_argument("--ttt-steps", default="2", help="TTT inner steps: 1, 2 or auto")
+    p.add_argument("--mesh", help="shard views over devices: V (views) or DxV (data×views), e.g. 8 or 1x8")
+    p.add_argument("--stream-chunk", type=int, help="stream views through the device(s) this many at a time")
+    p.add_argument("--mode", choices=["crop", "pad"], default="crop", help="official preprocessing mode")
+    p.add_argument("--fps", type=float, default=1.0, help="frames per second sampled from videos")
+    p.add_argument("--size", type=int, default=518, help="model-input width (crop) or long side (pad), a "
+                                                        "multiple of 14 (default 518, the official size)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="infer.py", description="VGGT / VGG-T³ reconstruction from photos")
+    sub = parser.add_subparsers(dest="command")
+    r = sub.add_parser("reconstruct", help="images/folders/videos -> cameras, depth, points, COLMAP (default)")
+    r.add_argument("inputs", nargs="*", help="images, folders of images, or videos")
+    _add_model_args(r)
+    r.add_argument("--conf-percentile", type=float, default=50.0, help="drop points below this confidence "
+                                                                        "percentile (0-100)")
+    r.add_argument("--points", choices=["depth", "pointmap"], default="depth",
+                   help="points from unprojected depth (default) or the point head")
+    r.add_argument("--output", default="output", help="output folder")
+    q = sub.add_parser("localize", help="poses of new images in a reconstructed scene")
+    q.add_argument("images", nargs="+")
+    q.add_argument("--scene", required=True, help="a reconstruction folder (with scene.npz) or a scene .npz")
+    _add_model_args(q)
+    q.add_argument("--output", help="write poses.json here (default: the scene folder)")
+    c = sub.add_parser("convert", help="convert an official checkpoint once into a fast-loading saved model")
+    c.add_argument("checkpoint")
+    c.add_argument("output")
+    c.add_argument("--config")
+    c.add_argument("--overwrite", action="store_true")
+    v = sub.add_parser("view", help="open a reconstruction in a viser viewer on localhost")
+    v.add_argument("folder")
+    v.add_argument("--port", type=int, default=8080)
+    return parser
+
+
+def _mesh(spec: str | None):
+    if not spec:
+        return None
+    import vggt3_jax
+
+    try:
+        data, views = (1, int(spec)) if "x" not in spec else map(int, spec.lower().split("x"))
+    except ValueError:
+        raise UsageError(f"--mesh {spec!r}: expected V or DxV with integers, e.g. 8 or 2x4") from None
+    return vggt3_jax.make_mesh(views=views, data=data)
+
+
+def _size(size: int) -> int:
+    if size < 14 or size % 14:
+        raise UsageError(f"--size {size}: expected a positive multiple of 14 (the patch size), e.g. 518")
+    return size
+
+
+def _steps(s: str):
+    if s == "auto":
+        return s
+    if s not in ("0", "1", "2", "3", "4"):
+        raise UsageError(f"--ttt-steps {s!r}: expected 1, 2 or auto")
+    return int(s)
+
+
+def load(args):
+    import vggt3_jax
+
+    ckpt = args.checkpoint
+    if ckpt is None:
+        if not os.path.isdir(DEMO_DIR):
+            raise UsageError("no bundled demo model in this installation yet; pass --checkpoint (a VGGT or "
+                             "VGG-T³ weights file, Hugging Face folder or saved model; see the README)")
+        ckpt = DEMO_DIR
+    model = vggt3_jax.load_model(ckpt, config=args.config, dtype=args.dtype, progress=True)
+    kind = "vggt3" if model.config.mixer.kind == "ttt" else "vggt"
+    if args.model != "auto" and args.model != kind:
+        raise UsageError(f"{ckpt}: this is a {kind} checkpoint; --model {args.model} expected a {args.model} one")
+    if args.mixer and (args.mixer == "ttt") != (kind == "vggt3"):
+        raise UsageError(f"--mixer {args.mixer} does not fit the {kind} checkpoint {ckpt}")
+    if args.mixer and args.mixer != model.config.mixer.kind:  # softmax <-> softmax_entropy share all tensors
+        import dataclasses
+
+        model = model.with_config(model.config.replace(mixer=dataclasses.replace(model.config.mixer,
+                                                                                 kind=args.mixer)))
+    return model
+
+
+def _peak_rss_gib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
+
+
+def cmd_reconstruct(args) -> int:
+    import vggt3_jax
+    from vggt3_jax import export
+    from vggt3_jax.data import list_inputs
+
+    if not args.inputs:
+        if not os.path.isdir(os.path.join(DEMO_DIR, "example")):
+            raise UsageError("no images given and no bundled example scene yet; usage: python infer.py "
+                             "IMAGES_OR_FOLDER --checkpoint CKPT [--output DIR]")
+        args.inputs = [os.path.join(DEMO_DIR, "example")]
+    if not 0 <= args.conf_percentile <= 100:
+        raise UsageError(f"--conf-percentile {args.conf_percentile}: expected a percentile in [0, 100]")
+    export.check_writable(args.output)
+    steps, mesh, _ = _steps(args.ttt_steps), _mesh(args.mesh), _size(args.size)
+    files, _ = list_inputs(args.inputs)  # bad paths are reported before any model is loaded
+    t0 = time.time()
+    model = load(args)
+    rec = vggt3_jax.reconstruct(model, files, mode=args.mode, ttt_steps=steps, mesh=mesh,
+                                stream_chunk=args.stream_chunk, fps=args.fps, size=args.size, progress=True)
+    summary = rec.save(args.output, conf_percentile=args.conf_percentile, source=args.points)
+    print(f"reconstructed {summary['views']} views -> {summary['out_dir']}: {summary['points']:,} points kept "
+          f"(conf ≥ p{args.conf_percentile:g}), {time.time() - t0:.1f} s, peak host memory {_peak_rss_gib():.2f} GiB")
+    return 0
+
+
+def cmd_localize(args) -> int:
+    import numpy as np
+
+    import vggt3_jax
+    from vggt3_jax import export
+    from vggt3_jax.data import load_images
+
+    path = os.path.join(args.scene, "scene.npz") if os.path.isdir(args.scene) else args.scene
+    scene = vggt3_jax.Scene.load(path)
+    model = load(args)
+    if model.config.to_dict()["aggregator"] != scene.config["aggregator"] or model.config.mixer.kind != "ttt":
+        raise UsageError(f"{path}: the scene was made by a different model than {args.checkpoint or 'the demo'}")
+    images, frames = load_images(args.images, mode=args.mode, fps=args.fps, target=_size(args.size))
+    if tuple(images.shape[-2:]) != tuple(scene.image_size):
+        raise UsageError(f"query images preprocess to {images.shape[-2]}×{images.shape[-1]} but the scene was "
+                         f"mapped at {scene.image_size[0]}×{scene.image_size[1]}; use images of the same aspect "
+                         "ratio and --mode")
+    preds = vggt3_jax.with_geometry(dict(model.query(scene, images)))
+    c2w = np.asarray(vggt3_jax.closed_form_inverse_se3(preds["extrinsic"]))[0]
+    out_dir = args.output or os.path.dirname(os.path.abspath(path))
+    export.check_writable(out_dir)
+    poses = [dict(name=f.name, world_from_cam=c2w[i].tolist(), cam_from_world=np.asarray(preds["extrinsic"])[0, i]
+                  .tolist(), intrinsic_model=np.asarray(preds["intrinsic"])[0, i].tolist()) for i, f in enumerate(frames)]
+    with export.staged_output(out_dir) as tmp:
+        export.write_json(os.path.join(tmp, "poses.json"), {"frame": "the scene's world (its first mapping view)",
+                                                            "queries": poses})
+    for p in poses:
+        t = np.asarray(p["world_from_cam"])[:3, 3]
+        print(f"{p['name']}: camera centre ({t[0]: .4f}, {t[1]: .4f}, {t[2]: .4f})")
+    print(f"wrote {os.path.join(out_dir, 'poses.json')}")
+    return 0
+
+
+def cmd_convert(args) -> int:
+    import vggt3_jax
+
+    model = vggt3_jax.load_model(args.checkpoint, config=args.config, progress=True)
+    path = model.save(args.output, overwrite=args.overwrite)
+    print(f"saved {model.config.name} ({model.num_params():,} parameters) -> {path}")
+    return 0
+
+
+def cmd_view(args) -> int:
+    try:
+        import viser  # noqa: F401
+    except ImportError:
+        raise UsageError("the viewer needs viser: pip install 'vggt3-jax[view]'") from None
+    from vggt3_jax.viewer import serve
+
+    serve(args.folder, args.port)
+    return 0
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or (argv[0] not in COMMANDS and argv[0] not in ("-h", "--help")):
+        argv = ["reconstruct", *argv]
+    args = build_parser().parse_args(argv)
+    from vggt3_jax.checkpoints.convert import CheckpointMismatchError
+    from vggt3_jax.data.images import InputError
+
+    fmt = warnings.formatwarning
+    warnings.formatwarning = lambda msg, *a, **k: f"warning: {msg}\n"  # one line, no source excerpt
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", category=DeprecationWarning)
+            return {"reconstruct": cmd_reconstruct, "localize": cmd_localize, "convert": cmd_convert,
+                    "view": cmd_view}[args.command](args)
+    except (InputError, UsageError, CheckpointMismatchError, FileNotFoundError, FileExistsError, ImportError) as e:
+        print("error: " + "; ".join(line.strip() for line in str(e).splitlines()), file=sys.stderr)
+        return 2
+    except ValueError as e:  # validation of shapes, configs, scenes: one line (VGGT3_DEBUG=1 re-raises)
+        if os.environ.get("VGGT3_DEBUG"):
+            raise
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    finally:
+        warnings.formatwarning = fmt

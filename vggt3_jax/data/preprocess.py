@@ -1,0 +1,110 @@
+"""The official VGGT preprocessing (`load_and_preprocess_images`), with OpenCV instead of PIL.
+
+crop: width 518, height round(h·518/w / 14)·14 (Python's banker's rounding), centre-crop rows beyond 518.
+pad:  long side 518, the other round(·/14)·14, padded to 518×518 with white.
+Mixed sizes are padded to the largest H and W with white, centred, as the official loader does.
+"""
+
+from __future__ import annotations
+
+import os
+
+import cv2
+import numpy as np
+
+from .images import TARGET, Frame
+
+PATCH = 14
+
+
+def resize(img: np.ndarray, w: int, h: int) -> np.ndarray:
+    """The official PIL-bicubic resize, approximated with OpenCV.
+
+    PIL's bicubic widens its kernel when downscaling (antialiasing); OpenCV's INTER_CUBIC does not and
+    aliases. INTER_AREA is the closest OpenCV filter for downscaling (mean |Δ| 0.5–1.1/255 against PIL
+    on the shared test photos, against 1.6–3.0/255 for INTER_CUBIC); upscaling uses INTER_CUBIC.
+    """
+    ih, iw = img.shape[:2]
+    interp = cv2.INTER_AREA if (w < iw or h < ih) else cv2.INTER_CUBIC
+    return np.clip(cv2.resize(img, (w, h), interpolation=interp), 0.0, 1.0)
+
+
+def preprocess_one(img: np.ndarray, mode: str = "crop", target: int = TARGET):
+    """-> (model-input image [H', W', 3], offset_xy, scale_xy) for one RGB float image."""
+    h, w = img.shape[:2]
+    if mode == "crop":
+        nw, nh = target, round(h * (target / w) / PATCH) * PATCH
+    elif mode == "pad":
+        if w >= h:
+            nw, nh = target, round(h * (target / w) / PATCH) * PATCH
+        else:
+            nw, nh = round(w * (target / h) / PATCH) * PATCH, target
+    else:
+        raise ValueError(f"mode must be 'crop' or 'pad', got {mode!r}")
+    nw, nh = max(nw, PATCH), max(nh, PATCH)
+    out = resize(img, nw, nh)
+    scale = (w / nw, h / nh)
+    offset = [0.0, 0.0]
+    if mode == "crop" and nh > target:
+        start = (nh - target) // 2
+        out, offset[1] = out[start:start + target], -float(start)
+    if mode == "pad":
+        top, left = (target - nh) // 2, (target - nw) // 2
+        out = _pad_white(out, target, target, top, left)
+        offset = [float(left), float(top)]
+    return out, tuple(offset), scale
+
+
+def _pad_white(img, H, W, top, left):
+    out = np.ones((H, W, 3), np.float32)
+    out[top:top + img.shape[0], left:left + img.shape[1]] = img
+    return out
+
+
+def stack(images: list[np.ndarray], names: list[str], sources: list[str], mode: str = "crop",
+          target: int = TARGET):
+    """Preprocess and stack -> (images [S, 3, H, W] float32 in [0, 1], frames)."""
+    outs, frames = [], []
+    for img, name, src in zip(images, names, sources):
+        out, off, scale = preprocess_one(img, mode, target)
+        outs.append(out)
+        frames.append(Frame(name, src, img.shape[:2], off, scale))
+    H, W = max(o.shape[0] for o in outs), max(o.shape[1] for o in outs)
+    if any(o.shape[:2] != (H, W) for o in outs):
+        for i, o in enumerate(outs):  # mixed sizes: pad to the largest with white, centred
+            top, left = (H - o.shape[0]) // 2, (W - o.shape[1]) // 2
+            outs[i] = _pad_white(o, H, W, top, left)
+            f = frames[i]
+            frames[i] = Frame(f.name, f.source, f.orig_hw, (f.offset_xy[0] + left, f.offset_xy[1] + top), f.scale_xy)
+    return np.stack([o.transpose(2, 0, 1) for o in outs]).astype(np.float32), frames
+
+
+def intrinsics_to_original(K: np.ndarray, frame: Frame) -> np.ndarray:
+    """Model-input intrinsics [3, 3] -> intrinsics of the original image (x_orig = (x − off)·scale)."""
+    sx, sy = frame.scale_xy
+    ox, oy = frame.offset_xy
+    out = np.array(K, np.float64).copy()
+    out[0, 0], out[0, 2] = K[0, 0] * sx, (K[0, 2] - ox) * sx
+    out[1, 1], out[1, 2] = K[1, 1] * sy, (K[1, 2] - oy) * sy
+    return out
+
+
+def load_images(paths, mode: str = "crop", fps: float = 1.0, target: int = TARGET, progress: bool = False):
+    """Files, folders or videos -> (images [S, 3, H, W] float32 in [0, 1], frames) in a deterministic order.
+
+    Folders are read sorted by file name; videos are sampled at `fps`; non-image files in folders are
+    skipped with a warning; any unreadable image is an InputError naming it.
+    """
+    from tqdm import tqdm
+
+    from .images import VIDEO_EXTS, list_inputs, read_image, read_video
+
+    files, _ = list_inputs(paths)
+    images, names, sources = [], [], []
+    for f in tqdm(files, desc="loading", unit="file", disable=not progress, leave=False):
+        if f.lower().endswith(VIDEO_EXTS):
+            for name, img in read_video(f, fps):
+                images.append(img), names.append(name), sources.append(f)
+        else:
+            images.append(read_image(f)), names.append(os.path.basename(f)), sources.append(f)
+    return stack(images, names, sources, mode, target)

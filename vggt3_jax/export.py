@@ -1,0 +1,143 @@
+"""Exports of a reconstruction: npz, PLY, GLB with camera frustums, COLMAP, depth PNGs, cameras.json.
+
+Every writer writes into a staging folder; `staged_output` moves the finished files into place only
+when all of them succeeded, so a failure leaves no partial outputs.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import tempfile
+
+import cv2
+import numpy as np
+
+
+@contextlib.contextmanager
+def staged_output(out_dir: str):
+    """Yield a temporary folder next to `out_dir`; on success move its files into `out_dir`."""
+    out_dir = os.path.abspath(out_dir)
+    parent = os.path.dirname(out_dir)
+    os.makedirs(parent, exist_ok=True)
+    tmp = tempfile.mkdtemp(prefix=f".{os.path.basename(out_dir)}.partial-", dir=parent)
+    try:
+        yield tmp
+        os.makedirs(out_dir, exist_ok=True)
+        for root, _, files in os.walk(tmp):
+            rel = os.path.relpath(root, tmp)
+            os.makedirs(os.path.join(out_dir, rel), exist_ok=True)
+            for f in files:
+                os.replace(os.path.join(root, f), os.path.join(out_dir, rel, f))
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def check_writable(out_dir: str):
+    """Fail before any work if `out_dir` cannot be created or written."""
+    from .data.images import InputError
+
+    out_dir = os.path.abspath(out_dir)
+    probe = out_dir
+    while not os.path.exists(probe):
+        probe = os.path.dirname(probe)
+    if not os.path.isdir(probe) or not os.access(probe, os.W_OK | os.X_OK):
+        raise InputError(f"{out_dir}: output folder is not writable; expected a folder you can write to")
+
+
+def write_ply(path: str, xyz: np.ndarray, rgb: np.ndarray):
+    """Binary PLY point cloud with colours (opens in open3d, MeshLab, CloudCompare)."""
+    import trimesh
+
+    trimesh.PointCloud(np.asarray(xyz, np.float32), colors=np.asarray(rgb, np.uint8)).export(path, file_type="ply")
+
+
+def _frustum(c2w: np.ndarray, K: np.ndarray, hw, size: float, color):
+    """A camera cone (apex at the centre, base on the image plane at depth `size`) as a trimesh mesh."""
+    import trimesh
+
+    h, w = hw
+    corners = np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float64)
+    rays = np.c_[(corners[:, 0] - K[0, 2]) / K[0, 0], (corners[:, 1] - K[1, 2]) / K[1, 1], np.ones(4)]
+    pts = np.vstack([[0, 0, 0], rays * size])
+    world = pts @ c2w[:3, :3].T + c2w[:3, 3]
+    faces = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 4, 1]])
+    faces = np.vstack([faces, faces[:, ::-1]])  # two-sided
+    return trimesh.Trimesh(world, faces, face_colors=np.tile(color, (len(faces), 1)), process=False)
+
+
+def write_glb(path: str, xyz, rgb, extrinsic, intrinsic, hw):
+    """Points and one frustum per camera in a GLB; the first camera's frame, OpenCV axes flipped to glTF's."""
+    import trimesh
+
+    c2w = np.linalg.inv(np.concatenate([extrinsic, np.tile([[[0, 0, 0, 1]]], (len(extrinsic), 1, 1))], 1))
+    gl = np.diag([1.0, -1.0, -1.0, 1.0])  # OpenCV (x right, y down, z forward) -> glTF (y up, z back)
+    scene = trimesh.Scene()
+    if len(xyz):
+        scene.add_geometry(trimesh.PointCloud(np.asarray(xyz) @ gl[:3, :3].T, colors=rgb), geom_name="points",
+                           node_name="points")
+        lo, hi = np.percentile(xyz, [5, 95], axis=0)
+        size = 0.05 * float(np.linalg.norm(hi - lo)) or 0.1
+    else:
+        size = 0.1
+    cmap = cv2.applyColorMap(np.linspace(0, 255, max(len(c2w), 2)).astype(np.uint8)[:, None], cv2.COLORMAP_RAINBOW)
+    for i, pose in enumerate(c2w):
+        color = np.r_[cmap[i, 0, ::-1], 255].astype(np.uint8)
+        scene.add_geometry(_frustum(gl @ pose, intrinsic[i], hw, size, color), node_name=f"camera_{i:04d}",
+                           geom_name=f"camera_{i:04d}")
+    scene.export(path, file_type="glb")
+
+
+def write_depth_pngs(folder: str, depth: np.ndarray, names: list[str]) -> list[float]:
+    """16-bit PNG per view (value·scale = depth, scale in cameras.json) and a colour preview."""
+    os.makedirs(folder, exist_ok=True)
+    scales = []
+    for d, name in zip(depth, names):
+        stem = os.path.splitext(name)[0]
+        d = np.nan_to_num(np.asarray(d, np.float64), nan=0.0, posinf=0.0)
+        scale = max(float(d.max()), 1e-12) / 65535.0
+        cv2.imwrite(os.path.join(folder, f"{stem}.png"), np.round(d / scale).astype(np.uint16))
+        lo, hi = np.percentile(d, [2, 98])
+        norm = np.clip((d - lo) / max(hi - lo, 1e-12), 0, 1)
+        cv2.imwrite(os.path.join(folder, f"{stem}_preview.png"),
+                    cv2.applyColorMap((255 * (1 - norm)).astype(np.uint8), cv2.COLORMAP_TURBO))
+        scales.append(scale)
+    return scales
+
+
+def write_colmap(folder: str, names, orig_hw, K_orig, extrinsic, xyz, rgb, uv_orig, view_idx):
+    """A COLMAP sparse model (cameras, images, points3D; pycolmap's binary format) at the original
+    image sizes: one PINHOLE camera per image, each 3-D point observed by the pixel it came from."""
+    import pycolmap
+
+    os.makedirs(folder, exist_ok=True)
+    rec = pycolmap.Reconstruction()
+    keypoints = [[] for _ in names]
+    point_ids = [[] for _ in names]
+    for j, (v, uv) in enumerate(zip(view_idx, uv_orig)):
+        point_ids[v].append(j)
+        keypoints[v].append(uv)
+    for i, name in enumerate(names):
+        K, (h, w) = K_orig[i], orig_hw[i]
+        cam = pycolmap.Camera(model="PINHOLE", width=int(w), height=int(h),
+                              params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], camera_id=i + 1)
+        rec.add_camera_with_trivial_rig(cam)
+        kp = np.asarray(keypoints[i], np.float64).reshape(-1, 2)
+        image = pycolmap.Image(name=name, keypoints=kp, camera_id=i + 1, image_id=i + 1)
+        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(np.asarray(extrinsic[i][:, :3], np.float64)),
+                                np.asarray(extrinsic[i][:, 3], np.float64))
+        rec.add_image_with_trivial_frame(image, pose)
+    for i in range(len(names)):
+        for k, j in enumerate(point_ids[i]):
+            track = pycolmap.Track()
+            track.add_element(i + 1, k)
+            rec.add_point3D(np.asarray(xyz[j], np.float64), track, np.asarray(rgb[j], np.uint8))
+    rec.write(folder)
+    return rec
+
+
+def write_json(path: str, obj):
+    with open(path, "w") as f:
+        json.dump(obj, f, indent=1)
