@@ -1,0 +1,141 @@
+"""The posed-scene format (evaluation and training data), its loader and writer.
+
+A scene is a folder:
+
+    scene.json          {"format": "vggt3-scene", "version": 1, "depth_unit": "m" | "scene",
+                         "views": [{"image": "images/000.png", "depth": "depth/000.npy" | null,
+                                    "mask": "masks/000.png" | null, "K": 3×3, "cam_from_world": 3×4}, ...]}
+    images/             RGB images (any format read_image reads)
+    depth/              z-depth per pixel: float32 .npy in depth_unit, or 16-bit .png with "depth_scale"
+                        (depth = value × depth_scale) in the view entry; 0 / non-finite = invalid
+    masks/              optional 8-bit PNG, non-zero = valid pixel
+
+Intrinsics K are for the stored image size; extrinsics are camera-from-world [R|t], OpenCV axes
+(x right, y down, z forward). The loader checks every file and value and names what is wrong.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+
+import cv2
+import numpy as np
+
+from .images import InputError, read_image
+
+FORMAT, VERSION = "vggt3-scene", 1
+
+
+@dataclasses.dataclass
+class SceneData:
+    names: list
+    images: np.ndarray  # [S, H, W, 3] float32 in [0, 1]
+    depth: np.ndarray | None  # [S, H, W] float32, 0 where invalid
+    K: np.ndarray  # [S, 3, 3]
+    extrinsic: np.ndarray  # [S, 3, 4] camera-from-world
+    depth_unit: str = "m"
+    masks: np.ndarray | None = None  # [S, H, W] bool
+
+    @property
+    def valid(self) -> np.ndarray:
+        """Pixels with ground-truth depth (and inside the mask)."""
+        v = np.isfinite(self.depth) & (self.depth > 0) if self.depth is not None else np.ones(self.images.shape[:3], bool)
+        return v & self.masks if self.masks is not None else v
+
+    def subset(self, idx) -> "SceneData":
+        idx = list(idx)
+        pick = lambda a: None if a is None else a[idx]  # noqa: E731
+        return SceneData([self.names[i] for i in idx], self.images[idx], pick(self.depth), self.K[idx],
+                         self.extrinsic[idx], self.depth_unit, pick(self.masks))
+
+
+def _matrix(v, shape, where):
+    a = np.asarray(v, np.float64)
+    if a.shape != shape or not np.isfinite(a).all():
+        raise InputError(f"{where}: expected a finite {shape[0]}×{shape[1]} matrix, got {np.shape(v)}")
+    return a
+
+
+def _read_depth(path: str, entry: dict, hw, where: str) -> np.ndarray:
+    if not os.path.isfile(path):
+        raise InputError(f"{path}: depth file missing ({where})")
+    if path.endswith(".npy"):
+        d = np.load(path).astype(np.float32)
+    else:
+        raw = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+        if raw is None or raw.dtype != np.uint16 or raw.ndim != 2:
+            raise InputError(f"{path}: expected a single-channel 16-bit PNG depth map")
+        if "depth_scale" not in entry:
+            raise InputError(f"{where}: a 16-bit PNG depth needs 'depth_scale' (depth = value × depth_scale)")
+        d = raw.astype(np.float32) * float(entry["depth_scale"])
+    if d.shape != tuple(hw):
+        raise InputError(f"{path}: depth is {d.shape[1]}×{d.shape[0]}, the image is {hw[1]}×{hw[0]}")
+    return np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32)
+
+
+def load_scene(folder: str) -> SceneData:
+    meta_path = os.path.join(folder, "scene.json")
+    if not os.path.isfile(meta_path):
+        raise InputError(f"{folder}: no scene.json; expected a scene folder (see vggt3_jax/data/scenes.py)")
+    try:
+        with open(meta_path) as f:
+            meta = json.load(f)
+    except json.JSONDecodeError as e:
+        raise InputError(f"{meta_path}: not valid JSON ({e})") from None
+    if meta.get("format") != FORMAT or meta.get("version") != VERSION:
+        raise InputError(f"{meta_path}: expected format {FORMAT!r} version {VERSION}")
+    views = meta.get("views") or []
+    if not views:
+        raise InputError(f"{meta_path}: no views")
+    names, images, depths, masks, Ks, exts = [], [], [], [], [], []
+    for i, v in enumerate(views):
+        where = f"{meta_path} view {i}"
+        img = read_image(os.path.join(folder, v["image"]))
+        if images and img.shape != images[0].shape:
+            raise InputError(f"{where}: image {img.shape[1]}×{img.shape[0]} differs from view 0's size")
+        names.append(os.path.basename(v["image"]))
+        images.append(img)
+        Ks.append(_matrix(v.get("K"), (3, 3), f"{where} K"))
+        exts.append(_matrix(v.get("cam_from_world"), (3, 4), f"{where} cam_from_world"))
+        if v.get("depth"):
+            depths.append(_read_depth(os.path.join(folder, v["depth"]), v, img.shape[:2], where))
+        if v.get("mask"):
+            m = cv2.imread(os.path.join(folder, v["mask"]), cv2.IMREAD_GRAYSCALE)
+            if m is None or m.shape != img.shape[:2]:
+                raise InputError(f"{where}: mask {v['mask']} missing or not the image's size")
+            masks.append(m > 0)
+    for what, got in (("depth", depths), ("mask", masks)):
+        if got and len(got) != len(views):
+            raise InputError(f"{meta_path}: {len(got)} of {len(views)} views have a {what}; give all or none")
+    return SceneData(names, np.stack(images), np.stack(depths) if depths else None, np.stack(Ks), np.stack(exts),
+                     meta.get("depth_unit", "m"), np.stack(masks) if masks else None)
+
+
+def write_scene(folder: str, scene: SceneData) -> str:
+    """Write `scene` in the format (images as PNG, depth as float32 .npy); atomic per scene folder."""
+    from ..export import staged_output
+
+    with staged_output(folder) as tmp:
+        os.makedirs(os.path.join(tmp, "images"))
+        views = []
+        for i, name in enumerate(scene.names):
+            stem = os.path.splitext(name)[0]
+            img = (np.clip(scene.images[i], 0, 1) * 255).round().astype(np.uint8)
+            cv2.imwrite(os.path.join(tmp, "images", f"{stem}.png"), img[..., ::-1])
+            v = {"image": f"images/{stem}.png", "K": scene.K[i].tolist(), "cam_from_world": scene.extrinsic[i].tolist(),
+                 "depth": None, "mask": None}
+            if scene.depth is not None:
+                os.makedirs(os.path.join(tmp, "depth"), exist_ok=True)
+                np.save(os.path.join(tmp, "depth", f"{stem}.npy"), scene.depth[i].astype(np.float32))
+                v["depth"] = f"depth/{stem}.npy"
+            if scene.masks is not None:
+                os.makedirs(os.path.join(tmp, "masks"), exist_ok=True)
+                cv2.imwrite(os.path.join(tmp, "masks", f"{stem}.png"), scene.masks[i].astype(np.uint8) * 255)
+                v["mask"] = f"masks/{stem}.png"
+            views.append(v)
+        with open(os.path.join(tmp, "scene.json"), "w") as f:
+            json.dump({"format": FORMAT, "version": VERSION, "depth_unit": scene.depth_unit, "views": views}, f,
+                      indent=1)
+    return folder

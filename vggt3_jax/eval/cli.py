@@ -1,0 +1,154 @@
+"""`python eval.py`: score models on posed scenes; convert public layouts; generate synthetic scenes.
+
+    python eval.py run SCENE [SCENE ...] --checkpoint CKPT [--views 24] [--output results/]
+    python eval.py convert colmap SPARSE_DIR IMAGE_DIR OUT | tum FOLDER OUT --fx .. | dtu FOLDER OUT
+    python eval.py synthetic OUT_DIR --scenes 4 --views 24 --size 70
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def markdown(rows: dict) -> str:
+    """One table: a row per scene (and the mean), a column per metric."""
+    cols = sorted({k for r in rows.values() for k in _flat(r)})
+    lines = ["| scene | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    for name, r in rows.items():
+        f = _flat(r)
+        lines.append(f"| {name} | " + " | ".join(f"{f[c]:.4g}" if isinstance(f.get(c), (int, float)) else "–"
+                                                 for c in cols) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def overall(results: dict) -> dict:
+    flat = [_flat(r) for r in results.values()]
+    keys = sorted({k for f in flat for k in f})
+    return {k: float(np.mean([f[k] for f in flat if k in f])) for k in keys}
+
+
+def cmd_run(args) -> int:
+    import vggt3_jax
+    from vggt3_jax import export
+    from vggt3_jax.cli import _mesh, _steps
+    from vggt3_jax.data.scenes import load_scene
+
+    from .protocols import evaluate
+
+    export.check_writable(args.output)
+    model = vggt3_jax.load_model(args.checkpoint, config=args.config, progress=True)
+    if args.mixer and args.mixer != model.config.mixer.kind:
+        import dataclasses
+
+        model = model.with_config(model.config.replace(mixer=dataclasses.replace(model.config.mixer,
+                                                                                 kind=args.mixer)))
+    results = {}
+    for folder in args.scenes:
+        t = time.time()
+        name = os.path.basename(os.path.normpath(folder))
+        results[name] = evaluate(model, load_scene(folder), num_views=args.views, ttt_steps=_steps(args.ttt_steps),
+                                 mesh=_mesh(args.mesh), stream_chunk=args.stream_chunk)
+        print(f"{name}: " + ", ".join(f"{k}={v:.4g}" for k, v in _flat(results[name]).items()
+                                     if k.split(".")[-1] in ("ate", "mAA30", "abs_rel", "chamfer"))
+              + f" ({time.time() - t:.1f} s)")
+    summary = {"checkpoint": args.checkpoint, "model": model.config.name, "mixer": model.config.mixer.kind,
+               "views": args.views, "scenes": results, "mean": overall(results)}
+    with export.staged_output(args.output) as tmp:
+        with open(os.path.join(tmp, "results.json"), "w") as f:
+            json.dump(summary, f, indent=1)
+        for name, r in results.items():
+            with open(os.path.join(tmp, f"{name}.md"), "w") as f:
+                f.write(markdown({name: r}))
+        with open(os.path.join(tmp, "results.md"), "w") as f:
+            f.write(markdown({**results, "**mean**": {k: v for k, v in summary["mean"].items()}}))
+    print(f"wrote {os.path.join(args.output, 'results.json')} and results.md")
+    return 0
+
+
+def cmd_convert(args) -> int:
+    from vggt3_jax.data import converters
+    from vggt3_jax.data.scenes import write_scene
+
+    if args.layout == "colmap":
+        scene = converters.from_colmap(args.src, args.images)
+    elif args.layout == "tum":
+        K = np.array([[args.fx, 0, args.cx], [0, args.fy, args.cy], [0, 0, 1]])
+        scene = converters.from_tum(args.src, K, args.depth_factor, every=args.every)
+    else:
+        scene = converters.from_dtu_idr(args.src)
+    write_scene(args.out, scene)
+    print(f"wrote {len(scene.names)} views -> {args.out}")
+    return 0
+
+
+def cmd_synthetic(args) -> int:
+    from vggt3_jax.data.scenes import write_scene
+    from vggt3_jax.data.synthetic import make_scene
+
+    for i in range(args.scenes):
+        write_scene(os.path.join(args.out, f"scene_{args.seed + i:04d}"),
+                    make_scene(args.seed + i, args.views, (args.size, args.size)))
+    print(f"wrote {args.scenes} scenes -> {args.out}")
+    return 0
+
+
+def build_parser():
+    p = argparse.ArgumentParser(prog="eval.py", description="evaluate VGGT / VGG-T³ on posed scenes")
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="score a model on scenes in the vggt3 scene format")
+    r.add_argument("scenes", nargs="+")
+    r.add_argument("--checkpoint", required=True)
+    r.add_argument("--config")
+    r.add_argument("--mixer", choices=["softmax", "softmax_entropy", "ttt"])
+    r.add_argument("--views", type=int, default=None, help="use the first N views of each scene")
+    r.add_argument("--ttt-steps", default="2")
+    r.add_argument("--mesh")
+    r.add_argument("--stream-chunk", type=int)
+    r.add_argument("--output", default="eval_results")
+    c = sub.add_parser("convert", help="public layouts -> the scene format")
+    c.add_argument("layout", choices=["colmap", "tum", "dtu"])
+    c.add_argument("src", help="COLMAP sparse folder / TUM sequence folder / DTU IDR scene folder")
+    c.add_argument("out")
+    c.add_argument("--images", help="COLMAP: the image folder")
+    for k, v in (("fx", 517.3), ("fy", 516.5), ("cx", 318.6), ("cy", 255.3)):  # TUM fr1 defaults
+        c.add_argument(f"--{k}", type=float, default=v)
+    c.add_argument("--depth-factor", type=float, default=5000.0)
+    c.add_argument("--every", type=int, default=1, help="TUM: keep every k-th frame")
+    s = sub.add_parser("synthetic", help="procedural posed scenes with exact depth")
+    s.add_argument("out")
+    s.add_argument("--scenes", type=int, default=4)
+    s.add_argument("--views", type=int, default=24)
+    s.add_argument("--size", type=int, default=70)
+    s.add_argument("--seed", type=int, default=0)
+    return p
+
+
+def main(argv=None) -> int:
+    from vggt3_jax.checkpoints.convert import CheckpointMismatchError
+    from vggt3_jax.cli import UsageError
+    from vggt3_jax.data.images import InputError
+
+    args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        return {"run": cmd_run, "convert": cmd_convert, "synthetic": cmd_synthetic}[args.command](args)
+    except (InputError, UsageError, CheckpointMismatchError, FileNotFoundError, ValueError) as e:
+        if os.environ.get("VGGT3_DEBUG"):
+            raise
+        print("error: " + "; ".join(line.strip() for line in str(e).splitlines()), file=sys.stderr)
+        return 2
