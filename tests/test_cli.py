@@ -133,3 +133,12 @@ def test_no_arguments_without_demo_model_is_a_clear_message(capsys, monkeypatch,
     monkeypatch.setattr(cli, "DEMO_DIR", str(tmp_path / "no-demo"))
     assert cli.main([]) == 2
     assert "no images given and no bundled example scene" in capsys.readouterr().err
+
+
+def test_no_arguments_reconstructs_the_bundled_example(tmp_path, monkeypatch):
+    if not os.path.isdir(os.path.join(cli.DEMO_DIR, "model")):
+        pytest.skip("no bundled demo model in this checkout")
+    monkeypatch.chdir(tmp_path)
+    assert cli.main([]) == 0  # python infer.py: demo model, example scene, ./output
+    pred = np.load(tmp_path / "output" / "predictions.npz")
+    assert pred["depth"].shape == (8, 70, 70, 1) and (tmp_path / "output" / "sparse" / "images.bin").exists()

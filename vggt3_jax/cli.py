@@ -14,7 +14,7 @@ import time
 import warnings
 
 COMMANDS = ("reconstruct", "localize", "convert", "view")
-DEMO_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "demo")
+DEMO_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "demo")  # model/ and example/
 
 
 class UsageError(ValueError):
@@ -35,8 +35,9 @@ def _add_model_args(p):
     p.add_argument("--stream-chunk", type=int, help="stream views through the device(s) this many at a time")
     p.add_argument("--mode", choices=["crop", "pad"], default="crop", help="official preprocessing mode")
     p.add_argument("--fps", type=float, default=1.0, help="frames per second sampled from videos")
-    p.add_argument("--size", type=int, default=518, help="model-input width (crop) or long side (pad), a "
-                                                        "multiple of 14 (default 518, the official size)")
+    p.add_argument("--size", type=int, default=None, help="model-input width (crop) or long side (pad), a "
+                                                         "multiple of 14 (default 518, the official size; "
+                                                         "the demo model's own size for the demo model)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -78,7 +79,9 @@ def _mesh(spec: str | None):
     return vggt3_jax.make_mesh(views=views, data=data)
 
 
-def _size(size: int) -> int:
+def _size(size: int | None) -> int | None:
+    if size is None:
+        return None
     if size < 14 or size % 14:
         raise UsageError(f"--size {size}: expected a positive multiple of 14 (the patch size), e.g. 518")
     return size
@@ -97,11 +100,13 @@ def load(args):
 
     ckpt = args.checkpoint
     if ckpt is None:
-        if not os.path.isdir(DEMO_DIR):
-            raise UsageError("no bundled demo model in this installation yet; pass --checkpoint (a VGGT or "
+        ckpt = os.path.join(DEMO_DIR, "model")
+        if not os.path.isdir(ckpt):
+            raise UsageError("no bundled demo model in this installation; pass --checkpoint (a VGGT or "
                              "VGG-T³ weights file, Hugging Face folder or saved model; see the README)")
-        ckpt = DEMO_DIR
     model = vggt3_jax.load_model(ckpt, config=args.config, dtype=args.dtype, progress=True)
+    if args.size is None:  # the demo model runs at the size it was trained at; real models at 518
+        args.size = model.config.dino.img_size if args.checkpoint is None else 518
     kind = "vggt3" if model.config.mixer.kind == "ttt" else "vggt"
     if args.model != "auto" and args.model != kind:
         raise UsageError(f"{ckpt}: this is a {kind} checkpoint; --model {args.model} expected a {args.model} one")
@@ -135,7 +140,7 @@ def cmd_reconstruct(args) -> int:
     steps, mesh, _ = _steps(args.ttt_steps), _mesh(args.mesh), _size(args.size)
     files, _ = list_inputs(args.inputs)  # bad paths are reported before any model is loaded
     t0 = time.time()
-    model = load(args)
+    model = load(args)  # also settles --size
     rec = vggt3_jax.reconstruct(model, files, mode=args.mode, ttt_steps=steps, mesh=mesh,
                                 stream_chunk=args.stream_chunk, fps=args.fps, size=args.size, progress=True)
     summary = rec.save(args.output, conf_percentile=args.conf_percentile, source=args.points)
@@ -156,7 +161,8 @@ def cmd_localize(args) -> int:
     model = load(args)
     if model.config.to_dict()["aggregator"] != scene.config["aggregator"] or model.config.mixer.kind != "ttt":
         raise UsageError(f"{path}: the scene was made by a different model than {args.checkpoint or 'the demo'}")
-    images, frames = load_images(args.images, mode=args.mode, fps=args.fps, target=_size(args.size))
+    _size(args.size)
+    images, frames = load_images(args.images, mode=args.mode, fps=args.fps, target=args.size)
     if tuple(images.shape[-2:]) != tuple(scene.image_size):
         raise UsageError(f"query images preprocess to {images.shape[-2]}×{images.shape[-1]} but the scene was "
                          f"mapped at {scene.image_size[0]}×{scene.image_size[1]}; use images of the same aspect "

@@ -61,7 +61,7 @@ def make_scene(seed: int = 0, num_views: int = 24, hw: tuple = (70, 70), fov_deg
     half = rng.uniform([2.0, 1.2, 2.0], [3.5, 2.0, 3.5])  # room half-extents (m)
     objects = []
     for _ in range(rng.integers(3, 6)):
-        c = rng.uniform(-0.6, 0.6, 3) * half
+        c = rng.uniform(-0.4, 0.4, 3) * half  # objects near the centre: cameras on the ring see past them
         if rng.random() < 0.5:
             objects.append(("sphere", c, rng.uniform(0.2, 0.5)))
         else:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
@@ -70,17 +71,17 @@ class Aggregator(nnx.Module):
         pos = patch_positions(hh // self.patch_size, ww // self.patch_size, self.patch_start_idx)
         return tokens, pos
 
-    def frame_block(self, i: int, tokens_bspc, pos_p2):
+    def frame_block(self, i: int, tokens_bspc, pos_p2, remat: str | None = None):
         b, s, p, c = tokens_bspc.shape
         pos = jnp.broadcast_to(pos_p2, (b * s, p, 2))
-        out = self.frame_blocks[i](tokens_bspc.reshape(b * s, p, c), pos).reshape(b, s, p, c)
+        out = _call(self.frame_blocks[i], tokens_bspc.reshape(b * s, p, c), pos, remat).reshape(b, s, p, c)
         return parallel.constrain(out, *_TOKENS)
 
-    def global_block(self, i: int, tokens_bspc, pos_p2, **mixer_kw):
+    def global_block(self, i: int, tokens_bspc, pos_p2, remat: str | None = None, **mixer_kw):
         """Global block i over all views' tokens; returns tokens, or (tokens, fast weights) for a TTT mixer."""
         b, s, p, c = tokens_bspc.shape
         pos = jnp.broadcast_to(jnp.tile(pos_p2, (s, 1)), (b, s * p, 2))
-        out = self.global_blocks[i](tokens_bspc.reshape(b, s * p, c), pos, **mixer_kw)
+        out = _call(self.global_blocks[i], tokens_bspc.reshape(b, s * p, c), pos, remat, **mixer_kw)
         out, aux = out if isinstance(out, tuple) else (out, None)
         out = parallel.constrain(out.reshape(b, s, p, c), *_TOKENS)
         return out if aux is None else (out, aux)
@@ -97,23 +98,40 @@ class Aggregator(nnx.Module):
                       fast_weights=None if fast_weights is None else fast_weights[i], return_weights=return_weights)
         return kw
 
-    def __call__(self, images_bs3hw, first_view: bool = True, **opts):
+    def __call__(self, images_bs3hw, first_view: bool = True, remat: str | None = None, **opts):
         """-> {layer: [b, s, P, 2C] = concat(frame out, global out)} for the kept layers only, plus the
         per-layer fitted fast weights (a list, empty for softmax mixers).
 
         opts: ttt_steps, view_mask [b, s] (1 real, 0 padding), fast_weights (frozen, per layer),
-        grad_reduce (cross-device sum of TTT gradients), return_weights.
+        grad_reduce (cross-device sum of TTT gradients), return_weights. remat: a jax.checkpoint_policies
+        name to rematerialise every block with in the backward pass (training).
         """
         tokens, pos = self.embed(images_bs3hw, first_view)
         grid_hw = tuple(d // self.patch_size for d in images_bs3hw.shape[-2:])
         out, weights = {}, []
         for i in range(len(self.frame_blocks)):
-            tokens = self.frame_block(i, tokens, pos)
+            tokens = self.frame_block(i, tokens, pos, remat)
             frame_out = tokens
-            res = self.global_block(i, tokens, pos, **self.mixer_kwargs(i, tokens.shape, grid_hw, **opts))
+            res = self.global_block(i, tokens, pos, remat, **self.mixer_kwargs(i, tokens.shape, grid_hw, **opts))
             tokens, w = res if isinstance(res, tuple) else (res, None)
             if w is not None:
                 weights.append(w)
             if i in self.kept_layers:
                 out[i] = jnp.concatenate([frame_out, tokens], axis=-1)
         return out, weights
+
+
+_ARRAY_KW = ("token_mask", "fast_weights")
+
+
+def _call(block, x, pos, remat: str | None, **kw):
+    """block(x, pos, **kw), rematerialised under the named checkpoint policy when `remat` is set."""
+    if remat is None:
+        return block(x, pos, **kw)
+    graphdef, state = nnx.split(block)
+    arrays = {k: kw.pop(k) for k in _ARRAY_KW if kw.get(k) is not None}
+
+    def run(st, x, pos, arrays):
+        return nnx.merge(graphdef, st)(x, pos, **kw, **arrays)
+
+    return jax.checkpoint(run, policy=getattr(jax.checkpoint_policies, remat))(state, x, pos, arrays)

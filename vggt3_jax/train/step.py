@@ -1,0 +1,92 @@
+"""Optimiser, trainable/frozen split and the jitted train step (functional on nnx.split state)."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import functools
+import re
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import nnx
+
+from .losses import total_loss
+
+TRAINABLE = re.compile(r"^aggregator/global_blocks/\d+/attn/(qkv|proj|lr_fc|short_conv_qkv)/")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    steps: int = 1000
+    lr: float = 1e-4  # at batch 16; scaled linearly with the images per step
+    ref_batch: int = 16
+    warmup: int = 1000
+    warmup_from: float = 0.1
+    final_lr: float = 1e-6
+    weight_decay: float = 0.05
+    b1: float = 0.9
+    b2: float = 0.95
+    eps: float = 1e-6
+    clip: float = 1.0
+    trainable: str = "ttt"  # "ttt": global attention only (the paper); "all": everything (from scratch)
+    ttt_steps: int = 1
+    remat: str | None = "nothing_saveable"  # jax.checkpoint_policies name per block, or None
+
+
+def trainable_filter(kind: str):
+    """An nnx filter: the parameters fine-tuning updates."""
+    def f(path, value):
+        if not isinstance(value, nnx.Param):
+            return False
+        return kind == "all" or bool(TRAINABLE.match("/".join(map(str, path)) + "/"))
+
+    return f
+
+
+def schedule(cfg: TrainConfig, images_per_step: int):
+    peak = cfg.lr * images_per_step / cfg.ref_batch
+    warm = optax.linear_schedule(cfg.warmup_from * peak, peak, max(cfg.warmup, 1))
+    decay = optax.cosine_decay_schedule(peak, max(cfg.steps - cfg.warmup, 1), alpha=cfg.final_lr / peak)
+    return optax.join_schedules([warm, decay], [cfg.warmup])
+
+
+def optimizer(cfg: TrainConfig, images_per_step: int):
+    return optax.chain(optax.clip_by_global_norm(cfg.clip),
+                       optax.adamw(schedule(cfg, images_per_step), b1=cfg.b1, b2=cfg.b2, eps=cfg.eps,
+                                   weight_decay=cfg.weight_decay))
+
+
+def split(module, kind: str):
+    """-> graphdef, trainable params, frozen params, other state (fast-weight buffers)."""
+    return nnx.split(module, trainable_filter(kind), nnx.Param, ...)
+
+
+def _norm(tree):
+    return jnp.sqrt(sum(jnp.sum(jnp.square(x.astype(jnp.float32))) for x in jax.tree.leaves(tree)))
+
+
+def make_step(graphdef, tx, cfg: TrainConfig, mesh=None):
+    """step(train, opt_state, frozen, rest, batch) -> (train, opt_state, metrics); frozen/rest unchanged.
+
+    With `mesh`, the batch is sharded over (data, views) and the TTT fit runs per device with a psum of
+    its fast-weight gradients, exactly as in sharded inference; parameters stay replicated.
+    """
+    from .. import parallel
+
+    def loss_fn(train, frozen, rest, batch):
+        model = nnx.merge(graphdef, train, frozen, rest)
+        with parallel.use_mesh(mesh) if mesh is not None else contextlib.nullcontext():
+            preds = model(batch["images"], ttt_steps=cfg.ttt_steps, view_mask=batch["view_mask"], remat=cfg.remat)
+        return total_loss(preds, batch)
+
+    @functools.partial(jax.jit, donate_argnums=(0, 1))
+    def step(train, opt_state, frozen, rest, batch):
+        (loss, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(train, frozen, rest, batch)
+        updates, opt_state = tx.update(grads, opt_state, train)
+        train = optax.apply_updates(train, updates)
+        metrics = {**terms, "grad_norm": _norm(grads), "update_norm": _norm(updates), "param_norm": _norm(train)}
+        return train, opt_state, metrics
+
+    return step
