@@ -3,6 +3,8 @@
 # Trains the tiny VGG-T³ from scratch on synthetic rooms, and the same architecture with softmax
 # global attention as the baseline, side by side, then scores both and the untrained model on
 # held-out rooms. STEPS is what fitted the time budget on the 2-core CPU (both runs share the cores).
+# The shipped model is the step-100 checkpoint of the first such run, which (like its softmax twin)
+# stopped early on non-finite gradients, since fixed (safe norms in train/losses.py).
 set -euo pipefail
 STEPS=${STEPS:-220}
 OUT=${OUT:-/tmp/vggt3_demo}

@@ -53,6 +53,19 @@ def test_loss_functions_hand_values():
     assert float(losses.quantile_filtered_mean(small, jnp.ones(3, bool))) == pytest.approx(101.0)
 
 
+def test_loss_gradients_stay_finite_where_prediction_equals_ground_truth():
+    """Two runs of the demo training stopped on NaN gradients: ‖Δ‖ and normals at exactly zero."""
+    gt = jnp.asarray(np.random.default_rng(0).normal(size=(1, 1, 6, 6, 3)))
+    pred = gt.at[0, 0, :3].set(gt[0, 0, :3] + 0.1).at[0, 0, 4, 4].set(gt[0, 0, 4, 3])  # Δ = 0 and a flat spot
+    m = jnp.ones((1, 1, 6, 6), bool)
+
+    def f(p):
+        out = losses.regression_loss(p, jnp.full((1, 1, 6, 6), 2.0), gt, m, "normal")
+        return out["conf"] + out["reg"] + out["grad"] + losses.gradient_loss(p, gt, m)
+
+    assert np.isfinite(np.asarray(jax.grad(f)(pred))).all()
+
+
 def test_camera_loss_and_gt_normalisation():
     sc = make_scene(0, 3, (28, 28))
     ext, K = jnp.asarray(sc.extrinsic[None]), jnp.asarray(sc.K[None])

@@ -69,9 +69,9 @@ class Trainer:
     def _state(self):
         return {"train": self.train, "opt_state": self.opt_state}
 
-    def restore(self) -> bool:
-        """Resume from the latest checkpoint (parameters, optimizer state, step; data follows the step)."""
-        latest = self.ckpt.latest_step()
+    def restore(self, step: int | None = None) -> bool:
+        """Resume from the latest (or a given) checkpoint: parameters, optimizer state, step; data follows."""
+        latest = self.ckpt.latest_step() if step is None else step
         if latest is None:
             return False
         abstract = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), self._state())

@@ -38,6 +38,14 @@ def normalize_gt(extrinsic, depth, intrinsic, valid):
     return e44[..., :3, :], depth / scale[:, None, None, None], world / scale[:, None, None, None, None]
 
 
+def safe_norm(x, axis=-1):
+    """‖x‖ whose gradient is 0 (not NaN) at x = 0, as torch.norm's: NaN cotangents of masked-out
+    entries would otherwise poison the whole gradient through jnp.where."""
+    sq = jnp.sum(x * x, axis=axis)
+    pos = sq > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+
+
 def _masked_mean(x, m):
     m = m.astype(x.dtype)
     return jnp.sum(jnp.where(m > 0, x, 0.0)) / jnp.maximum(jnp.sum(m), 1.0)
@@ -66,7 +74,7 @@ def quantile_filtered_mean(x, m, q: float = 0.98, min_count: int = 1000):
     x = jnp.where(m, x, 0.0)
     count = jnp.sum(m)
     xc = jnp.minimum(x, 100.0)
-    thr = jnp.nanquantile(jnp.where(m, xc, jnp.nan), q, method="nearest")
+    thr = jax.lax.stop_gradient(jnp.nanquantile(jnp.where(m, xc, jnp.nan), q, method="nearest"))
     keep = m & (xc < thr)
     use_filter = (count > min_count) & (jnp.sum(keep) > min_count)
     plain = _masked_mean(x, m)
@@ -95,7 +103,7 @@ def _normals(pts, m):
     dirs = [pts[:, :, :-2, 1:-1] - c, pts[:, :, 1:-1, :-2] - c, pts[:, :, 2:, 1:-1] - c, pts[:, :, 1:-1, 2:] - c]
     n = sum(jnp.cross(dirs[i], dirs[(i + 1) % 4]) for i in range(4))
     valid = m[:, :, 1:-1, 1:-1] & m[:, :, :-2, 1:-1] & m[:, :, 2:, 1:-1] & m[:, :, 1:-1, :-2] & m[:, :, 1:-1, 2:]
-    return n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), 1e-12), valid
+    return n / jnp.maximum(safe_norm(n)[..., None], 1e-12), valid
 
 
 def normal_loss(pred, gt, m, scales: int = 3):
@@ -113,7 +121,7 @@ def normal_loss(pred, gt, m, scales: int = 3):
 def regression_loss(pred, conf, gt, m, grad: str, gamma: float = 1.0, alpha: float = 0.2):
     """conf-weighted L2 (γ‖Δ‖·conf − α·log conf), plain ‖Δ‖ and a gradient term ("grad" or "normal")."""
     gt = jnp.clip(jnp.nan_to_num(gt), -100.0, 100.0)
-    err = jnp.linalg.norm(gt - pred, axis=-1)
+    err = safe_norm(gt - pred)
     loss_conf = quantile_filtered_mean(gamma * err * conf - alpha * jnp.log(conf), m)
     loss_reg = quantile_filtered_mean(err, m)
     loss_grad = gradient_loss(pred, gt, m) if grad == "grad" else normal_loss(pred, gt, m)
