@@ -11,7 +11,7 @@ from util import SHARED
 
 from vggt3_jax.data import converters
 from vggt3_jax.data.images import InputError
-from vggt3_jax.data.scenes import SceneData, load_scene, write_scene
+from vggt3_jax.data.scenes import load_scene, write_scene
 from vggt3_jax.data.synthetic import make_scene
 from vggt3_jax.eval import protocols
 

@@ -8,7 +8,6 @@ tokens, so query poses come out in the mapping's frame (view 0 of the map is the
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import functools
 import json
@@ -83,13 +82,10 @@ class Scene:
                    tuple(meta["image_size"]), meta["ttt_steps"])
 
 
-def _mesh_ctx(mesh):
-    return parallel.use_mesh(mesh) if mesh is not None else contextlib.nullcontext()
-
 
 @functools.partial(jax.jit, static_argnames=("graphdef", "frames_chunk", "ttt_steps", "mesh"))
 def _map(graphdef, state, images, view_mask, frames_chunk: int, ttt_steps: int, mesh=None):
-    with _mesh_ctx(mesh):
+    with parallel.maybe_mesh(mesh):
         model = nnx.merge(graphdef, state)
         layers, weights = model.aggregator(images, ttt_steps=ttt_steps, return_weights=True, view_mask=view_mask)
         preds = model.heads(layers, images.shape[-2:], frames_chunk, view_mask=view_mask)
@@ -131,7 +127,7 @@ def map_scene(model, images, *, ttt_steps=2, frames_chunk=8, mesh=None, return_i
         state = parallel.replicate(state, mesh)
     with jax.default_matmul_precision(model.precision):
         preds, weights, cam, layers = _map(model.graphdef, state, padded, mask, frames_chunk, steps, mesh)
-    preds = {k: [a[:, :s] for a in v] if isinstance(v, list) else v[:, :s] for k, v in preds.items()}
+    preds = parallel.drop_padding(preds, s)
     scene = Scene(list(weights), cam[:, :s], preds["pose_enc"], model.config.to_dict(), tuple(images.shape[-2:]),
                   steps)
     return (scene, preds, {i: t[:, :s] for i, t in layers.items()}) if return_internals else scene

@@ -139,7 +139,7 @@ class Model:
         with jax.default_matmul_precision(self.precision):
             out = _sharded_forward(self.graphdef, self._placed[1], parallel.global_array(padded, spec),
                                    parallel.global_array(mask, spec), frames_chunk, steps, mesh)
-        out = {k: [a[:, :s] for a in v] if isinstance(v, list) else v[:, :s] for k, v in out.items()}
+        out = parallel.drop_padding(out, s)
         out["images"] = images
         return out
 

@@ -70,6 +70,16 @@ def use_mesh(mesh: Mesh, rules=RULES):
         _CTX.reset(token)
 
 
+def maybe_mesh(mesh: Mesh | None):
+    """use_mesh(mesh), or nothing when mesh is None."""
+    return use_mesh(mesh) if mesh is not None else contextlib.nullcontext()
+
+
+def drop_padding(preds: dict, s: int) -> dict:
+    """Per-view outputs [b, S_padded, ...] (and lists of them) cut back to the first s views."""
+    return {k: [a[:, :s] for a in v] if isinstance(v, list) else v[:, :s] for k, v in preds.items()}
+
+
 def current() -> MeshContext | None:
     return _CTX.get()
 

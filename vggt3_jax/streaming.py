@@ -12,7 +12,6 @@ Softmax mixers cannot stream: every query needs every key at once.
 
 from __future__ import annotations
 
-import contextlib
 import functools
 
 import jax
@@ -30,19 +29,16 @@ from .ops.rope import patch_positions
 _TOKENS = ("batch", "views", None, None)
 
 
-def _ctx(mesh):
-    return parallel.use_mesh(mesh) if mesh is not None else contextlib.nullcontext()
-
 
 @functools.partial(jax.jit, static_argnames=("gd", "first_view", "mesh"))
 def _embed(gd, st, images, first_view: bool, mesh):
-    with _ctx(mesh):
+    with parallel.maybe_mesh(mesh):
         return nnx.merge(gd, st).embed(images, first_view)[0]
 
 
 @functools.partial(jax.jit, static_argnames=("gd", "mesh"))
 def _frame(gd, st, tokens, pos, mesh):
-    with _ctx(mesh):
+    with parallel.maybe_mesh(mesh):
         b, s, p, c = tokens.shape
         blk = nnx.merge(gd, st)
         out = blk(tokens.reshape(b * s, p, c), jnp.broadcast_to(pos, (b * s, p, 2))).reshape(b, s, p, c)
@@ -69,7 +65,7 @@ def _grad(gd, st, tokens, pos, mask, w, grid, mesh):
     blk = nnx.merge(gd, st)
     if mesh is None:
         return ttt.FastWeights(*local(blk, tokens, mask, *w))
-    with _ctx(mesh):
+    with parallel.maybe_mesh(mesh):
         wn = ("batch", None, None, None)
         return ttt.FastWeights(*parallel.shard_module_call(blk, local, (tokens, mask, *w),
                                                           (_TOKENS, ("batch", "views"), wn, wn, wn), (wn,) * 3))
@@ -77,7 +73,7 @@ def _grad(gd, st, tokens, pos, mask, w, grid, mesh):
 
 @functools.partial(jax.jit, static_argnames=("gd", "grid", "mesh"))
 def _apply(gd, st, tokens, pos, w, grid, mesh):
-    with _ctx(mesh):
+    with parallel.maybe_mesh(mesh):
         blk = nnx.merge(gd, st)
         b, s, p, c = tokens.shape
         x, (q, _, _, _) = _project(blk, tokens, pos, (s, *grid))
@@ -92,7 +88,7 @@ def _update(w, g, ref, norm_kw):
 
 @functools.partial(jax.jit, static_argnames=("gd", "hw", "frames_chunk", "mesh"))
 def _dpt_heads(gd, st, layers, hw, frames_chunk: int, mesh):
-    with _ctx(mesh):
+    with parallel.maybe_mesh(mesh):
         model = nnx.merge(gd, st)
         out = {}
         from .nn.vggt import _dpt
@@ -185,7 +181,7 @@ def _heads(module, kept, mask, spans, hw, frames_chunk, host, mesh, s):
              for j in range(len(spans))]
     for k in dense[0]:
         out[k] = jnp.asarray(np.concatenate([host.down(d[k]) for d in dense], axis=1))
-    out = {k: [a[:, :s] for a in v] if isinstance(v, list) else v[:, :s] for k, v in out.items()}
+    out = parallel.drop_padding(out, s)
     return out
 
 

@@ -8,7 +8,7 @@ from flax import nnx
 from ..config import DinoConfig
 from ..ops.resize import resize_bicubic_antialias
 from .blocks import Attention, Block
-from .layers import Precision, conv, layer_norm
+from .layers import Precision, layer_norm
 
 
 class PatchEmbed(nnx.Module):

@@ -61,8 +61,11 @@ class Trainer:
         self.opt_state = self.tx.init(self.train)
         self.step_fn = make_step(self.graphdef, self.tx, cfg, mesh)
         self.step = 0
+        # XLA:CPU's in-process collectives can deadlock against orbax's background save thread
+        # (seen with fake CPU devices); save synchronously there, asynchronously on GPU/TPU.
+        async_save = not (mesh is not None and jax.default_backend() == "cpu")
         opts = ocp.CheckpointManagerOptions(max_to_keep=keep, save_interval_steps=save_every,
-                                            enable_async_checkpointing=True)
+                                            enable_async_checkpointing=async_save)
         self.ckpt = ocp.CheckpointManager(os.path.join(self.workdir, "checkpoints"), options=opts)
         self.metrics_path = os.path.join(self.workdir, "metrics.jsonl")
 

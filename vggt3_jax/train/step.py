@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import functools
 import re
@@ -77,7 +76,7 @@ def make_step(graphdef, tx, cfg: TrainConfig, mesh=None):
 
     def loss_fn(train, frozen, rest, batch):
         model = nnx.merge(graphdef, train, frozen, rest)
-        with parallel.use_mesh(mesh) if mesh is not None else contextlib.nullcontext():
+        with parallel.maybe_mesh(mesh):
             preds = model(batch["images"], ttt_steps=cfg.ttt_steps, view_mask=batch["view_mask"], remat=cfg.remat)
         return total_loss(preds, batch)
 
