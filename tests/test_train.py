@@ -128,10 +128,14 @@ def test_killed_run_resumes_on_the_same_loss_curve(scenes, tmp_path):
            "--warmup", "1", "--trainable", "ttt", "--remat", "none", "--save-every", "1"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     ckpts = tmp_path / "run" / "checkpoints"
-    deadline = time.time() + 300
-    while time.time() < deadline and not (ckpts.is_dir() and any(p.name.isdigit() and int(p.name) >= 3
-                                                                  for p in ckpts.iterdir())):
+    deadline = time.time() + 900  # a cold compile on a busy 2-core machine can take minutes
+
+    def saved_3():
+        return ckpts.is_dir() and any(p.name.isdigit() and int(p.name) >= 3 for p in ckpts.iterdir())
+
+    while time.time() < deadline and proc.poll() is None and not saved_3():
         time.sleep(0.2)
+    assert saved_3(), "the first run wrote no checkpoint past step 3 in time"
     proc.send_signal(signal.SIGKILL)  # killed mid-run, wherever it is
     proc.wait()
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
