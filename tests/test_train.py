@@ -147,8 +147,10 @@ def test_killed_run_resumes_on_the_same_loss_curve(scenes, tmp_path):
 
 
 def test_sharded_step_equals_single_device(scenes, tmp_path):
-    single = _trainer(scenes, tmp_path / "a", steps=2, save_every=100)
-    sharded = _trainer(scenes, tmp_path / "b", steps=2, save_every=100, mesh=make_mesh(views=4, data=2))
+    # no checkpoints here: an orbax save of 8-device arrays has hung XLA:CPU mid-run in CI (the
+    # checkpoint path is covered by the resume tests)
+    single = _trainer(scenes, tmp_path / "a", steps=2, save_every=0)
+    sharded = _trainer(scenes, tmp_path / "b", steps=2, save_every=0, mesh=make_mesh(views=4, data=2))
     h1, h2 = single.run(2, progress=False), sharded.run(2, progress=False)
     single.close(), sharded.close()
     np.testing.assert_allclose([h["total"] for h in h2], [h["total"] for h in h1], rtol=1e-5)

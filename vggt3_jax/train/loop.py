@@ -52,6 +52,7 @@ class Trainer:
     def __init__(self, model: Model, data: Batches, workdir: str, cfg: TrainConfig, save_every: int = 100,
                  keep: int = 3, mesh=None):
         self.model, self.data, self.cfg, self.workdir = model, data, cfg, os.path.abspath(workdir)
+        self.save_every = save_every  # 0: no checkpoints
         self.graphdef, self.train, self.frozen, self.rest = split(model.module, cfg.trainable)
         self.mesh = mesh
         if mesh is not None:  # parameters replicated over the mesh; batches sharded in `_put`
@@ -64,7 +65,7 @@ class Trainer:
         # XLA:CPU's in-process collectives can deadlock against orbax's background save thread
         # (seen with fake CPU devices); save synchronously there, asynchronously on GPU/TPU.
         async_save = not (mesh is not None and jax.default_backend() == "cpu")
-        opts = ocp.CheckpointManagerOptions(max_to_keep=keep, save_interval_steps=save_every,
+        opts = ocp.CheckpointManagerOptions(max_to_keep=keep, save_interval_steps=max(save_every, 1),
                                             enable_async_checkpointing=async_save)
         self.ckpt = ocp.CheckpointManager(os.path.join(self.workdir, "checkpoints"), options=opts)
         self.metrics_path = os.path.join(self.workdir, "metrics.jsonl")
@@ -91,6 +92,8 @@ class Trainer:
         return True
 
     def save(self, force: bool = False):
+        if not self.save_every:
+            return
         self.ckpt.save(self.step, args=ocp.args.Composite(state=ocp.args.StandardSave(self._state()),
                                                           meta=ocp.args.JsonSave({"step": self.step})), force=force)
 
@@ -120,7 +123,7 @@ class Trainer:
                 self.save()
                 bar.update(1)
                 bar.set_postfix(loss=f"{m['total']:.4f}")
-        if self.ckpt.latest_step() != self.step:
+        if self.save_every and self.ckpt.latest_step() != self.step:
             self.save(force=True)
         self.ckpt.wait_until_finished()
         bar.close()
