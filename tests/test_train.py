@@ -33,7 +33,8 @@ def scenes(tmp_path_factory):
 
 def _trainer(scenes, workdir, steps, save_every=2, mesh=None, seed=0):
     model = init_model("scratch", "tiny", seed=0)
-    return Trainer(model, Batches(scenes, views=4, batch=2, seed=seed), str(workdir),
+    multiples = (1, 1) if mesh is None else (mesh.shape["data"], mesh.shape["views"])
+    return Trainer(model, Batches(scenes, views=4, batch=2, seed=seed, multiples=multiples), str(workdir),
                    TrainConfig(steps=steps, **CFG), save_every=save_every, mesh=mesh)
 
 
@@ -125,7 +126,8 @@ def test_killed_run_resumes_on_the_same_loss_curve(scenes, tmp_path):
     data_root = os.path.dirname(scenes[0])
     cmd = [sys.executable, os.path.join(ROOT, "train.py"), "--config", "tiny", "--data", data_root,
            "--workdir", str(tmp_path / "run"), "--steps", "6", "--views", "4", "--batch", "2", "--lr", "2e-3",
-           "--warmup", "1", "--trainable", "ttt", "--remat", "none", "--save-every", "1"]
+           "--warmup", "1", "--trainable", "ttt", "--remat", "none", "--save-every", "1",
+           "--mesh", "none", "--long-side", "0"]  # the reference's data and device
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     ckpts = tmp_path / "run" / "checkpoints"
     deadline = time.time() + 900  # a cold compile on a busy 2-core machine can take minutes
@@ -158,3 +160,47 @@ def test_sharded_step_equals_single_device(scenes, tmp_path):
     # gradient entries shows up as up to ~0.3% of one step's update (lr ~1e-3): bound it at 1%
     for a, b in zip(jax.tree.leaves(single.train), jax.tree.leaves(sharded.train)):
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-5)
+
+
+def test_cli_trains_bf16_with_view_range_adaptive_batch_and_aspect(scenes, tmp_path):
+    from vggt3_jax import load_model
+    from vggt3_jax.train.cli import main
+
+    wd, out = tmp_path / "run", tmp_path / "model"
+    rc = main(["--config", "tiny", "--data", os.path.dirname(scenes[0]), "--workdir", str(wd), "--steps", "2",
+               "--views", "2:4", "--images-per-device", "6", "--long-side", "28", "--aspect", "0.5:2",
+               "--dtype", "bfloat16", "--mesh", "none", "--save-every", "0", "--warmup", "1", "--remat", "none",
+               "--seed", "18", "--export", str(out)])  # seed 18 draws (b 1, s 4, 14×28) twice: one compile
+    assert rc == 0
+    lines = [json.loads(x) for x in (wd / "metrics.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in lines] == [1, 2] and all(np.isfinite(x["total"]) for x in lines)
+    assert all(2 <= x["views"] <= 4 and x["images"] == 6 // x["views"] * x["views"] for x in lines)
+    assert load_model(str(out)).config.mixer.kind == "ttt"  # the export loads as a saved model
+
+
+def test_mesh_flag():
+    from vggt3_jax.train.cli import build_mesh
+
+    assert dict(build_mesh("2x4").shape) == {"data": 2, "views": 4}
+    assert build_mesh("none") is None and dict(build_mesh(None).shape) == {"data": 8, "views": 1}
+    with pytest.raises(ValueError, match="DATAxVIEWS"):
+        build_mesh("4")
+    with pytest.raises(ValueError, match="needs 12 devices"):
+        build_mesh("3x4")
+
+
+def test_prefetch_raises_the_producers_error():
+    """A producer that dies must not leave the training loop waiting forever (it once hung CI)."""
+    from vggt3_jax.train.data import prefetch
+
+    def make(step):
+        if step == 2:
+            raise ValueError("bad scene at step 2")
+        return step
+
+    got = []
+    with pytest.raises(ValueError, match="bad scene at step 2"):
+        for step, item in prefetch(make, 0, 5):
+            got.append(item)
+    assert got == [0, 1]
+    assert [s for s, _ in prefetch(lambda s: s, 3, 6)] == [3, 4, 5]

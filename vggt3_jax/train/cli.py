@@ -27,6 +27,44 @@ def scene_folders(root: str) -> list[str]:
     return found
 
 
+def _range(text: str, name: str, cast):
+    lo, sep, hi = text.partition(":")
+    try:
+        lo, hi = cast(lo), cast(hi) if sep else cast(lo)
+    except ValueError:
+        raise ValueError(f"--{name} {text!r}: expected N or MIN:MAX") from None
+    return lo, hi
+
+
+def build_mesh(spec: str | None):
+    """A (data, views) mesh from 'DATAxVIEWS', None for 'none'; default: all devices on data (or none if one)."""
+    import jax
+
+    from .. import parallel
+
+    if spec is not None and spec.lower() == "none":
+        return None
+    if spec is None:
+        return parallel.make_mesh(views=1, data=jax.device_count()) if jax.device_count() > 1 else None
+    d, sep, v = spec.lower().partition("x")
+    if not (sep and d.isdigit() and v.isdigit()):
+        raise ValueError(f"--mesh {spec!r}: expected DATAxVIEWS, e.g. 2x4")
+    return parallel.make_mesh(views=int(v), data=int(d))
+
+
+def make_batches(args, folders: list[str], config, mesh):
+    from .data import Batches
+
+    lo, hi = _range(args.views, "views", int)
+    multiples = (1, 1) if mesh is None else (mesh.shape["data"], mesh.shape["views"])
+    devices = 1 if mesh is None else mesh.size
+    long_side = config.dino.img_size if args.long_side is None else (args.long_side or None)
+    return Batches(folders, lo, args.batch, args.seed, max_views=hi if hi != lo else None,
+                   images_per_step=args.images_per_device and args.images_per_device * devices,
+                   long_side=long_side, aspect_range=_range(args.aspect, "aspect", float),
+                   patch=config.patch_size, multiples=multiples)
+
+
 def build_parser():
     p = argparse.ArgumentParser(prog="train.py", description="fine-tune VGG-T³ (or train it from scratch)")
     p.add_argument("--config", default="tiny", help="preset name or JSON (the VGGT architecture to linearise)")
@@ -36,8 +74,17 @@ def build_parser():
     p.add_argument("--init", default="scratch", help="scratch | vggt:PATH (linearise) | vggt3:PATH (continue)")
     p.add_argument("--mixer", choices=["ttt", "softmax", "softmax_entropy"], default="ttt",
                    help="global mixer when training from scratch (softmax: the VGGT baseline)")
-    p.add_argument("--views", type=int, default=8, help="views per collection")
-    p.add_argument("--batch", type=int, default=2, help="collections per step")
+    p.add_argument("--views", default="8", help="views per collection: N, or MIN:MAX drawn per step (paper 2:24)")
+    p.add_argument("--batch", type=int, default=2, help="collections per step (unless --images-per-device)")
+    p.add_argument("--images-per-device", type=int, default=None,
+                   help="adaptive batch: collections = this × devices // views (the paper uses ~48)")
+    p.add_argument("--long-side", type=int, default=None,
+                   help="resize views to this long side (default: the config's image size; 0: keep the scenes' size)")
+    p.add_argument("--aspect", default="0.5:2.0", help="width/height range MIN:MAX drawn per step (1:1: square)")
+    p.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32",
+                   help="compute dtype (bfloat16: bf16 matmuls, fp32 master weights, norms and heads)")
+    p.add_argument("--mesh", default=None,
+                   help="DATAxVIEWS device mesh, e.g. 2x4; none: one device (default: every device on data)")
     p.add_argument("--lr", type=float, default=1e-4, help="peak learning rate at 16 images per step")
     p.add_argument("--warmup", type=int, default=1000)
     p.add_argument("--trainable", choices=["ttt", "all"], default=None,
@@ -46,26 +93,31 @@ def build_parser():
     p.add_argument("--save-every", type=int, default=100)
     p.add_argument("--keep", type=int, default=3)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--distributed", action="store_true",
+                   help="multi-host: call jax.distributed.initialize() first (TPU pods, SLURM, or JAX_COORDINATOR_* env)")
     p.add_argument("--export", help="write the final model here as a saved model")
     return p
 
 
 def main(argv=None) -> int:
     from ..data.images import InputError
-    from .data import Batches
     from .loop import NonFiniteLoss, Trainer, init_model
     from .step import TrainConfig
 
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
+    if args.distributed:
+        import jax
+
+        jax.distributed.initialize()
     try:
         folders = scene_folders(args.data)
         trainable = args.trainable or ("all" if args.init == "scratch" else "ttt")
         cfg = TrainConfig(steps=args.steps, lr=args.lr, warmup=args.warmup, trainable=trainable,
                           remat=None if args.remat in ("none", "") else args.remat)
-        trainer = Trainer(init_model(args.init, args.config, args.seed, args.mixer), Batches(folders, args.views,
-                                                                                           args.batch,
-                                                                                 args.seed),
-                          args.workdir, cfg, save_every=args.save_every, keep=args.keep)
+        model = init_model(args.init, args.config, args.seed, args.mixer).astype(args.dtype)
+        mesh = build_mesh(args.mesh)
+        data = make_batches(args, folders, model.config, mesh)
+        trainer = Trainer(model, data, args.workdir, cfg, save_every=args.save_every, keep=args.keep, mesh=mesh)
         if trainer.restore():
             print(f"resuming from step {trainer.step}")
         history = trainer.run(args.steps)

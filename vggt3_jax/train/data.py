@@ -16,6 +16,7 @@ import numpy as np
 
 from ..data.scenes import SceneData, load_scene
 from ..eval.protocols import unproject
+from .augment import crop_box, crop_resize, sample_shape
 
 
 def covisibility(scene: SceneData, stride: int = 2, tol: float = 0.05) -> np.ndarray:
@@ -75,41 +76,108 @@ def color_jitter(img: np.ndarray, rng, strength: float = 0.1) -> np.ndarray:
 
 
 class Batches:
-    """batch(step) -> {"images" [b,s,3,h,w], "depth", "valid", "intrinsic", "extrinsic", "view_mask"}."""
+    """batch(step) -> {"images" [b,s,3,h,w], "depth", "valid", "intrinsic", "extrinsic", "view_mask"}.
 
-    def __init__(self, folders: list[str], views: int, batch: int, seed: int = 0, jitter: float = 0.1):
+    views: views per collection, or the least of them when `max_views` is set (then drawn per step).
+    images_per_step: the adaptive batch (the official recipe's ~48 images per device): b = images // s.
+    long_side: resize to this long side with a per-step aspect ratio from `aspect_range` (w/h) and a
+    random crop per view; None keeps the scenes' own size (they must then share it).
+    multiples: (b, s) are rounded down to multiples of these, the mesh's (data, views) sizes.
+    """
+
+    def __init__(self, folders: list[str], views: int, batch: int = 1, seed: int = 0, jitter: float = 0.1, *,
+                 max_views: int | None = None, images_per_step: int | None = None, long_side: int | None = None,
+                 aspect_range: tuple[float, float] = (0.5, 2.0), patch: int = 14, multiples: tuple[int, int] = (1, 1)):
         if not folders:
             raise ValueError("no training scenes")
+        if views < 1 or (max_views is not None and max_views < views):
+            raise ValueError(f"views: need 1 <= views <= max_views, got {views}, {max_views}")
         self.scenes = [load_scene(f) for f in folders]
         self.covis = [load_covis(f, s) for f, s in zip(folders, self.scenes)]
         self.views, self.batch, self.seed, self.jitter = views, batch, seed, jitter
+        self.max_views, self.images_per_step, self.long_side = max_views, images_per_step, long_side
+        self.aspect_range, self.patch, self.multiples = tuple(aspect_range), patch, tuple(multiples)
+        if long_side is None and len({sc.images.shape[1:3] for sc in self.scenes}) > 1:
+            raise ValueError("the scenes differ in image size: set long_side to resize them to one")
+        if long_side is not None:
+            sample_shape(np.random.default_rng(0), long_side, self.aspect_range, patch)  # validates now
+
+    @property
+    def nominal_images(self) -> int:
+        """Images per step the learning rate is scaled for."""
+        return self.images_per_step or self.batch * (self.max_views or self.views)
+
+    def plan(self, rng) -> tuple[int, int, tuple[int, int] | None]:
+        """(b, s, (h, w) or None) of one step."""
+        mb, ms = self.multiples
+        s = self.views if self.max_views is None else int(rng.integers(self.views, self.max_views + 1))
+        s = max(ms, s // ms * ms)
+        b = self.batch if self.images_per_step is None else max(1, self.images_per_step // s)
+        b = max(mb, b // mb * mb)
+        hw = None if self.long_side is None else sample_shape(rng, self.long_side, self.aspect_range, self.patch)
+        return b, s, hw
 
     def __call__(self, step: int) -> dict:
         rng = np.random.default_rng([self.seed, step])
-        items = []
-        for _ in range(self.batch):
-            k = int(rng.integers(len(self.scenes)))
-            sc = self.scenes[k]
-            idx = pick_views(self.covis[k], self.views, rng)
-            mask = np.zeros(self.views, np.float32)
-            mask[: len(idx)] = 1
-            idx = idx + [idx[0]] * (self.views - len(idx))  # pad short scenes (masked)
-            images = np.stack([color_jitter(sc.images[i], rng, self.jitter) for i in idx]).astype(np.float32)
-            items.append(dict(images=np.moveaxis(images, -1, 1), depth=sc.depth[idx], valid=sc.valid[idx],
-                              intrinsic=sc.K[idx].astype(np.float32), extrinsic=sc.extrinsic[idx].astype(np.float32),
-                              view_mask=mask))
+        b, s, hw = self.plan(rng)
+        items = [self._collection(rng, s, hw) for _ in range(b)]
         return {k: np.stack([it[k] for it in items]) for k in items[0]}
+
+    def _collection(self, rng, s: int, hw) -> dict:
+        k = int(rng.integers(len(self.scenes)))
+        sc = self.scenes[k]
+        idx = pick_views(self.covis[k], s, rng)
+        mask = np.zeros(s, np.float32)
+        mask[: len(idx)] = 1
+        idx = idx + [idx[0]] * (s - len(idx))  # pad short scenes (masked)
+        views = [self._view(sc, i, rng, hw) for i in idx]
+        out = {key: np.stack([v[j] for v in views]) for j, key in enumerate(("images", "depth", "valid", "intrinsic"))}
+        out["images"] = np.moveaxis(out["images"], -1, 1)
+        return dict(out, extrinsic=sc.extrinsic[idx].astype(np.float32), view_mask=mask)
+
+    def _view(self, sc, i: int, rng, hw):
+        img, depth, valid, K = sc.images[i], sc.depth[i], sc.valid[i], sc.K[i]
+        if hw is not None:
+            img, depth, valid, K = crop_resize(img, depth, valid, K, hw, crop_box(img.shape[:2], hw, rng))
+        img = color_jitter(img, rng, self.jitter).astype(np.float32)
+        return img, depth.astype(np.float32), valid, np.asarray(K, np.float32)
+
+
+class _Failed:
+    def __init__(self, error: BaseException):
+        self.error = error
 
 
 def prefetch(make, start: int, stop: int, depth: int = 2):
-    """Yield make(step) for steps start..stop−1, produced `depth` ahead in a background thread."""
+    """Yield make(step) for steps start..stop−1, produced `depth` ahead in a background thread.
+
+    An exception in the producer is re-raised here, in the consumer (a producer that died silently
+    would leave the training loop waiting forever on an empty queue).
+    """
     q: queue.Queue = queue.Queue(maxsize=depth)
+    stopped = threading.Event()
 
     def work():
-        for step in range(start, stop):
-            q.put((step, make(step)))
-        q.put(None)
+        try:
+            for step in range(start, stop):
+                item = (step, make(step))
+                while not stopped.is_set():
+                    try:
+                        q.put(item, timeout=0.5)
+                        break
+                    except queue.Full:
+                        pass
+                if stopped.is_set():
+                    return
+            q.put(None)
+        except BaseException as e:  # noqa: BLE001 - handed to the consumer, which raises it
+            q.put(_Failed(e))
 
-    threading.Thread(target=work, daemon=True).start()
-    while (item := q.get()) is not None:
-        yield item
+    threading.Thread(target=work, daemon=True, name="prefetch").start()
+    try:
+        while (item := q.get()) is not None:
+            if isinstance(item, _Failed):
+                raise item.error  # carries the producer's traceback
+            yield item
+    finally:
+        stopped.set()  # a consumer that stops early (error, NaN) lets the producer go

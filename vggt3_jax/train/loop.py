@@ -58,7 +58,12 @@ class Trainer:
         if mesh is not None:  # parameters replicated over the mesh; batches sharded in `_put`
             self.train, self.frozen, self.rest = (parallel.replicate(t, mesh) for t in
                                                   (self.train, self.frozen, self.rest))
-        self.tx = optimizer(cfg, data.batch * data.views)
+        if mesh is not None:
+            need = (mesh.shape["data"], mesh.shape["views"])
+            if any(m % n for m, n in zip(data.multiples, need)):
+                raise ValueError(f"batches must come in multiples of the mesh's (data, views) = {need}; "
+                                 f"build Batches(..., multiples={need})")
+        self.tx = optimizer(cfg, data.nominal_images)
         self.opt_state = self.tx.init(self.train)
         self.step_fn = make_step(self.graphdef, self.tx, cfg, mesh)
         self.step = 0
@@ -103,8 +108,9 @@ class Trainer:
         os.makedirs(self.workdir, exist_ok=True)
         history = []
         t0 = time.time()
-        bar = tqdm(total=steps, initial=self.step, desc="training", disable=not progress)
-        with open(self.metrics_path, "a") as log:
+        lead = jax.process_index() == 0  # one process writes the log and draws the bar
+        bar = tqdm(total=steps, initial=self.step, desc="training", disable=not (progress and lead))
+        with open(self.metrics_path, "a") if lead else open(os.devnull, "w") as log:
             for step, batch in prefetch(self.data, self.step, steps):
                 self.train, self.opt_state, m = self.step_fn(self.train, self.opt_state, self.frozen, self.rest,
                                                              self._put(batch))
@@ -113,8 +119,9 @@ class Trainer:
                 if bad:
                     raise NonFiniteLoss(f"step {step}: non-finite {', '.join(bad)} (total {m['total']})")
                 self.step = step + 1
-                m.update(step=self.step, lr=float(self.tx_lr(step)), images_per_s=self.data.batch * self.data.views
-                         / max(time.time() - t0, 1e-9))
+                b, s = batch["images"].shape[:2]
+                m.update(step=self.step, lr=float(self.tx_lr(step)), images=b * s, views=s,
+                         images_per_s=b * s / max(time.time() - t0, 1e-9))
                 t0 = time.time()
                 history.append(m)
                 if self.step % log_every == 0:
@@ -138,7 +145,7 @@ class Trainer:
     def tx_lr(self, step: int) -> float:
         from .step import schedule
 
-        return schedule(self.cfg, self.data.batch * self.data.views)(step)
+        return schedule(self.cfg, self.data.nominal_images)(step)
 
     def export(self, path: str):
         """The trained model as a saved model (`load_model(path)`)."""
