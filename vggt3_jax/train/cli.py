@@ -1,7 +1,8 @@
 """`python train.py`: linearise VGGT into VGG-T³ (or continue / start from scratch) and fine-tune.
 
     python train.py --config tiny --data scenes/ --workdir runs/tiny --steps 2000 --init scratch
-    python train.py --config vggt_1b --data scenes/ --workdir runs/1b --init vggt:VGGT-1B --views 24 --batch 2
+    python train.py --config vggt_1b --data scenes/ --workdir runs/1b --init vggt:VGGT-1B \
+        --views 2:24 --images-per-device 48 --dtype bfloat16 --mesh 8x1
 
 A workdir with checkpoints resumes where it stopped (parameters, optimizer state, step; the data order
 is a function of the step). Metrics go to WORKDIR/metrics.jsonl.
