@@ -1,5 +1,6 @@
 """Test setup: CPU backend with 8 fake devices and a persistent compilation cache (before any JAX op)."""
 
+import gc
 import os
 import tempfile
 
@@ -14,6 +15,20 @@ jax.config.update("jax_compilation_cache_dir",
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 from util import assemble_weights  # noqa: E402
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_executables():
+    """Drop compiled executables after each test module.
+
+    Every loaded XLA:CPU executable holds several memory maps; one process running the whole suite
+    reached the kernel's vm.max_map_count (65530), LLVM aborted while loading the next executable,
+    and the abort handler pycolmap (glog) installs deadlocked: CI hung instead of failing. Later
+    modules reload what they need from the persistent compilation cache.
+    """
+    yield
+    jax.clear_caches()
+    gc.collect()
 
 
 @pytest.fixture(scope="session")
