@@ -31,6 +31,23 @@ def _release_executables():
     gc.collect()
 
 
+def _map_count() -> int:
+    try:
+        with open("/proc/self/maps", "rb") as f:
+            return sum(1 for _ in f)
+    except OSError:  # not Linux
+        return 0
+
+
+@pytest.fixture(autouse=True)
+def _bound_memory_maps():
+    """Within a module too: release executables before the map count nears vm.max_map_count."""
+    yield
+    if _map_count() > 40000:
+        jax.clear_caches()
+        gc.collect()
+
+
 @pytest.fixture(scope="session")
 def vggt_tiny_weights(tmp_path_factory):
     return assemble_weights("vggt_tiny", str(tmp_path_factory.mktemp("w") / "vggt_tiny.safetensors"))
