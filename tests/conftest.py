@@ -27,6 +27,10 @@ def _release_executables():
     modules reload what they need from the persistent compilation cache.
     """
     yield
+    _release()
+
+
+def _release():
     jax.clear_caches()
     gc.collect()
 
@@ -44,8 +48,7 @@ def _bound_memory_maps():
     """Within a module too: release executables before the map count nears vm.max_map_count."""
     yield
     if _map_count() > 40000:
-        jax.clear_caches()
-        gc.collect()
+        _release()
 
 
 @pytest.fixture(scope="session")

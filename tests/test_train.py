@@ -15,7 +15,7 @@ import pytest
 
 from vggt3_jax.data.scenes import write_scene
 from vggt3_jax.data.synthetic import make_scene
-from vggt3_jax.parallel import make_mesh
+from vggt3_jax.parallel import make_mesh, mesh_multiples
 from vggt3_jax.train import losses
 from vggt3_jax.train.data import Batches, pick_views
 from vggt3_jax.train.loop import Trainer, init_model
@@ -33,8 +33,8 @@ def scenes(tmp_path_factory):
 
 def _trainer(scenes, workdir, steps, save_every=2, mesh=None, seed=0):
     model = init_model("scratch", "tiny", seed=0)
-    multiples = (1, 1) if mesh is None else (mesh.shape["data"], mesh.shape["views"])
-    return Trainer(model, Batches(scenes, views=4, batch=2, seed=seed, multiples=multiples), str(workdir),
+    data = Batches(scenes, views=4, batch=2, seed=seed, multiples=mesh_multiples(mesh))
+    return Trainer(model, data, str(workdir),
                    TrainConfig(steps=steps, **CFG), save_every=save_every, mesh=mesh)
 
 
@@ -149,8 +149,7 @@ def test_killed_run_resumes_on_the_same_loss_curve(scenes, tmp_path):
 
 
 def test_sharded_step_equals_single_device(scenes, tmp_path):
-    # no checkpoints here: an orbax save of 8-device arrays has hung XLA:CPU mid-run in CI (the
-    # checkpoint path is covered by the resume tests)
+    # no checkpoints here: the checkpoint path is covered by the resume tests
     single = _trainer(scenes, tmp_path / "a", steps=2, save_every=0)
     sharded = _trainer(scenes, tmp_path / "b", steps=2, save_every=0, mesh=make_mesh(views=4, data=2))
     h1, h2 = single.run(2, progress=False), sharded.run(2, progress=False)

@@ -70,13 +70,9 @@ def build_parser() -> argparse.ArgumentParser:
 def _mesh(spec: str | None):
     if not spec:
         return None
-    import vggt3_jax
+    from vggt3_jax.parallel import mesh_from_spec
 
-    try:
-        data, views = (1, int(spec)) if "x" not in spec else map(int, spec.lower().split("x"))
-    except ValueError:
-        raise UsageError(f"--mesh {spec!r}: expected V or DxV with integers, e.g. 8 or 2x4") from None
-    return vggt3_jax.make_mesh(views=views, data=data)
+    return mesh_from_spec(spec)  # a bad spec: a ValueError naming --mesh, reported as one line
 
 
 def _size(size: int | None) -> int | None:

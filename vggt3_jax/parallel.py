@@ -60,6 +60,22 @@ def make_mesh(views: int | None = None, data: int = 1, devices=None) -> Mesh:
                          devices=devices[: data * views])
 
 
+def mesh_from_spec(spec: str, *, require_data: bool = False) -> Mesh:
+    """The mesh a command-line `--mesh` names: 'DxV' (data×views) or, unless require_data, 'V'."""
+    d, sep, v = spec.lower().partition("x")
+    if not sep and not require_data:
+        d, v = "1", d
+    if not (d.isdigit() and v.isdigit()):
+        form = "DATAxVIEWS, e.g. 2x4" if require_data else "V or DxV with integers, e.g. 8 or 2x4"
+        raise ValueError(f"--mesh {spec!r}: expected {form}")
+    return make_mesh(views=int(v), data=int(d))
+
+
+def mesh_multiples(mesh: Mesh | None) -> tuple[int, int]:
+    """(data, views) sizes a batch's (b, s) must be multiples of to shard over `mesh`."""
+    return (1, 1) if mesh is None else (mesh.shape["data"], mesh.shape["views"])
+
+
 @contextlib.contextmanager
 def use_mesh(mesh: Mesh, rules=RULES):
     """Trace the model under `mesh` (inside jit): sharding constraints and shard_maps turn on."""

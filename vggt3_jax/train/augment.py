@@ -11,13 +11,18 @@ import cv2
 import numpy as np
 
 
-def sample_shape(rng, long_side: int, aspect_range: tuple[float, float], patch: int) -> tuple[int, int]:
-    """(h, w): a width/height ratio drawn log-uniformly from aspect_range, long side `long_side`."""
+def check_shape_args(long_side: int, aspect_range: tuple[float, float], patch: int):
     lo, hi = aspect_range
     if not 0 < lo <= hi:
         raise ValueError(f"aspect range must satisfy 0 < low <= high, got {aspect_range}")
     if long_side % patch:
         raise ValueError(f"the long side {long_side} must be a multiple of the patch size {patch}")
+
+
+def sample_shape(rng, long_side: int, aspect_range: tuple[float, float], patch: int) -> tuple[int, int]:
+    """(h, w): a width/height ratio drawn log-uniformly from aspect_range, long side `long_side`."""
+    check_shape_args(long_side, aspect_range, patch)
+    lo, hi = aspect_range
     aspect = float(np.exp(rng.uniform(np.log(lo), np.log(hi)))) if hi > lo else lo
     short = int(max(patch, round(long_side * min(aspect, 1 / aspect) / patch) * patch))
     return (short, long_side) if aspect >= 1 else (long_side, short)
@@ -46,12 +51,7 @@ def crop_resize(image, depth, valid, K, hw_out: tuple[int, int], box):
         img = _warp(image, m, (w, h), cv2.INTER_LINEAR)
     dep = _warp(depth, m, (w, h), cv2.INTER_NEAREST)
     val = _warp(valid.astype(np.uint8), m, (w, h), cv2.INTER_NEAREST).astype(bool)
-    K = np.asarray(K, np.float64).copy()
-    K[0] = K[0] * sx
-    K[1] = K[1] * sy
-    K[0, 2] += m[0, 2]
-    K[1, 2] += m[1, 2]
-    return img, dep, val & (dep > 0), K
+    return img, dep, val & (dep > 0), np.vstack([m, [0, 0, 1]]) @ np.asarray(K, np.float64)
 
 
 def _warp(a, m, size, interp):

@@ -43,27 +43,22 @@ def build_mesh(spec: str | None):
 
     from .. import parallel
 
-    if spec is not None and spec.lower() == "none":
-        return None
     if spec is None:
         return parallel.make_mesh(views=1, data=jax.device_count()) if jax.device_count() > 1 else None
-    d, sep, v = spec.lower().partition("x")
-    if not (sep and d.isdigit() and v.isdigit()):
-        raise ValueError(f"--mesh {spec!r}: expected DATAxVIEWS, e.g. 2x4")
-    return parallel.make_mesh(views=int(v), data=int(d))
+    return None if spec.lower() == "none" else parallel.mesh_from_spec(spec, require_data=True)
 
 
 def make_batches(args, folders: list[str], config, mesh):
+    from ..parallel import mesh_multiples
     from .data import Batches
 
     lo, hi = _range(args.views, "views", int)
-    multiples = (1, 1) if mesh is None else (mesh.shape["data"], mesh.shape["views"])
     devices = 1 if mesh is None else mesh.size
     long_side = config.dino.img_size if args.long_side is None else (args.long_side or None)
     return Batches(folders, lo, args.batch, args.seed, max_views=hi if hi != lo else None,
                    images_per_step=args.images_per_device and args.images_per_device * devices,
                    long_side=long_side, aspect_range=_range(args.aspect, "aspect", float),
-                   patch=config.patch_size, multiples=multiples)
+                   patch=config.patch_size, multiples=mesh_multiples(mesh))
 
 
 def build_parser():

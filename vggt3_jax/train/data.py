@@ -9,14 +9,14 @@ cached next to it (`covis.npy`).
 from __future__ import annotations
 
 import os
-import queue
-import threading
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
 from ..data.scenes import SceneData, load_scene
 from ..eval.protocols import unproject
-from .augment import crop_box, crop_resize, sample_shape
+from .augment import check_shape_args, crop_box, crop_resize, sample_shape
 
 
 def covisibility(scene: SceneData, stride: int = 2, tol: float = 0.05) -> np.ndarray:
@@ -100,7 +100,7 @@ class Batches:
         if long_side is None and len({sc.images.shape[1:3] for sc in self.scenes}) > 1:
             raise ValueError("the scenes differ in image size: set long_side to resize them to one")
         if long_side is not None:
-            sample_shape(np.random.default_rng(0), long_side, self.aspect_range, patch)  # validates now
+            check_shape_args(long_side, self.aspect_range, patch)
 
     @property
     def nominal_images(self) -> int:
@@ -143,41 +143,20 @@ class Batches:
         return img, depth.astype(np.float32), valid, np.asarray(K, np.float32)
 
 
-class _Failed:
-    def __init__(self, error: BaseException):
-        self.error = error
-
-
 def prefetch(make, start: int, stop: int, depth: int = 2):
-    """Yield make(step) for steps start..stop−1, produced `depth` ahead in a background thread.
+    """Yield (step, make(step)) for steps start..stop−1, produced `depth` ahead on a background thread.
 
-    An exception in the producer is re-raised here, in the consumer (a producer that died silently
-    would leave the training loop waiting forever on an empty queue).
+    Futures carry a producer's exception to the consumer, which raises it (a producer dying silently
+    once left the training loop waiting forever); a consumer that stops early cancels what is queued.
     """
-    q: queue.Queue = queue.Queue(maxsize=depth)
-    stopped = threading.Event()
-
-    def work():
+    with ThreadPoolExecutor(1, thread_name_prefix="prefetch") as pool:
+        pending = deque(pool.submit(make, s) for s in range(start, min(start + depth, stop)))
         try:
             for step in range(start, stop):
-                item = (step, make(step))
-                while not stopped.is_set():
-                    try:
-                        q.put(item, timeout=0.5)
-                        break
-                    except queue.Full:
-                        pass
-                if stopped.is_set():
-                    return
-            q.put(None)
-        except BaseException as e:  # noqa: BLE001 - handed to the consumer, which raises it
-            q.put(_Failed(e))
-
-    threading.Thread(target=work, daemon=True, name="prefetch").start()
-    try:
-        while (item := q.get()) is not None:
-            if isinstance(item, _Failed):
-                raise item.error  # carries the producer's traceback
-            yield item
-    finally:
-        stopped.set()  # a consumer that stops early (error, NaN) lets the producer go
+                item = pending.popleft().result()
+                if step + depth < stop:
+                    pending.append(pool.submit(make, step + depth))
+                yield step, item
+        finally:
+            for f in pending:
+                f.cancel()

@@ -55,20 +55,19 @@ class Trainer:
         self.save_every = save_every  # 0: no checkpoints
         self.graphdef, self.train, self.frozen, self.rest = split(model.module, cfg.trainable)
         self.mesh = mesh
+        need = parallel.mesh_multiples(mesh)
+        if any(m % n for m, n in zip(data.multiples, need)):
+            raise ValueError(f"batches must come in multiples of the mesh's (data, views) = {need}; "
+                             f"build Batches(..., multiples={need})")
         if mesh is not None:  # parameters replicated over the mesh; batches sharded in `_put`
             self.train, self.frozen, self.rest = (parallel.replicate(t, mesh) for t in
                                                   (self.train, self.frozen, self.rest))
-        if mesh is not None:
-            need = (mesh.shape["data"], mesh.shape["views"])
-            if any(m % n for m, n in zip(data.multiples, need)):
-                raise ValueError(f"batches must come in multiples of the mesh's (data, views) = {need}; "
-                                 f"build Batches(..., multiples={need})")
         self.tx = optimizer(cfg, data.nominal_images)
         self.opt_state = self.tx.init(self.train)
         self.step_fn = make_step(self.graphdef, self.tx, cfg, mesh)
         self.step = 0
-        # XLA:CPU's in-process collectives can deadlock against orbax's background save thread
-        # (seen with fake CPU devices); save synchronously there, asynchronously on GPU/TPU.
+        # Synchronous saves on CPU meshes (fake devices in tests), asynchronous on GPU/TPU. The CI hang
+        # first blamed on async saves was the test process exhausting vm.max_map_count (tests/conftest.py).
         async_save = not (mesh is not None and jax.default_backend() == "cpu")
         opts = ocp.CheckpointManagerOptions(max_to_keep=keep, save_interval_steps=max(save_every, 1),
                                             enable_async_checkpointing=async_save)
