@@ -21,7 +21,7 @@ import numpy as np
 
 import vggt3_jax
 from vggt3_jax.config import MixerConfig
-from vggt3_jax.linearize import ttt_config
+from vggt3_jax.linearization import ttt_config
 from vggt3_jax.model import _forward
 
 

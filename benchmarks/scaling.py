@@ -46,7 +46,7 @@ def _models(base):
 
 
 def _ttt_cfg(base):
-    from vggt3_jax.linearize import ttt_config
+    from vggt3_jax.linearization import ttt_config
 
     return ttt_config(base)
 

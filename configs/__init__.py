@@ -1,1 +1,3 @@
-"""Named model presets: `vggt3_jax.config.preset(name)` imports `configs.<name>` and calls `config()`."""
+"""Named model presets, one file each (`config(**kw) -> ModelConfig`), loaded by path through
+`vggt3_jax.config.preset(name)`; installed in wheels as `vggt3_jax/presets`, never as a top-level
+`configs` package."""

@@ -1,7 +1,7 @@
 """`small` with a TTT layer in every global block (scaling benchmarks)."""
 
-from configs.small import config as _small
+from vggt3_jax.config import preset
 
 
 def config():
-    return _small(mixer="ttt")
+    return preset("small", mixer="ttt")

@@ -1,7 +1,7 @@
 """The tiny VGG-T³ of the test fixtures: `tiny` with a TTT layer in every global block."""
 
-from configs.tiny import config as _tiny
+from vggt3_jax.config import preset
 
 
 def config():
-    return _tiny(mixer="ttt")
+    return preset("tiny", mixer="ttt")

@@ -5,70 +5,63 @@ Criteria from the fixture README, per array, max|port − ref| / max|ref|:
     island of the official code is copied (the 70×70 cases); ≤ 5e-7 on 42×70, whose bicubic-AA
     pos-embed interpolation we run in float64 (torch's float32 summation order is not reproducible).
   float32: ≤ 2e-5.
+Every array of every case is compared (DINO tokens and aggregated layers through the runtime's
+internals), and float64 is switched on for the float64 tests alone.
 """
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from util import CASES, load_case, rel_err
+from util import CASES, compare_all, load_case, rel_err
 
 import vggt3_jax
+from vggt3_jax import runtime
 
-ARRAYS = ("pose_enc", "pose_enc_list", "depth", "depth_conf", "world_points", "world_points_conf",
-          "extrinsic", "intrinsic", "world_points_from_depth")
 F64_TOL = {"s3_70x70": 1e-12, "s1_70x70": 1e-12, "s3_42x70": 5e-7}
 
 
 @jax.jit
-def _internals(module, images):
-    """DINO patch tokens and the aggregated layers, as the fixture stores them."""
+def _dino(module, images):
     agg = module.aggregator
-    return agg.dino_tokens(agg.normalize(images)), agg(images)[0]
+    with jax.default_matmul_precision(module.config.matmul_precision):
+        return agg.dino_tokens(agg.normalize(images))
 
 
 def _outputs(model, ref):
-    images = jnp.asarray(ref["images"], model.state["aggregator"]["camera_token"][...].dtype)
-    preds = vggt3_jax.with_geometry(model(images))
-    with jax.default_matmul_precision(model.precision):
-        dino, layers = _internals(model.module, images)
-    out = {k: preds[k] for k in ARRAYS}
+    images = np.asarray(ref["images"], model.state["aggregator"]["camera_token"][...].dtype)
+    preds, extras = runtime.run(model, "predict", images, internals=True)
+    preds = vggt3_jax.with_geometry(preds)
+    out = {k: v for k, v in preds.items() if k != "images"}
     out["pose_enc_list"] = np.stack(preds["pose_enc_list"])
-    out["dino_tokens"] = dino
-    out.update({f"agg_{i}": layers[i] for i in range(4)})
+    out["dino_tokens"] = _dino(model.module, jnp.asarray(images))
+    out.update({f"agg_{i}": t for i, t in extras["layers"].items()})
     return out
-
-
-def _compare(out, ref, tol):
-    errs = {k: rel_err(out[k], ref[k]) for k in out}
-    bad = {k: e for k, e in errs.items() if not e <= tol}
-    assert not bad, f"above {tol}: {bad}"
-    return errs
 
 
 @pytest.fixture(scope="module")
 def model_f64(vggt_tiny_weights):
-    prev = jax.config.jax_enable_x64
-    jax.config.update("jax_enable_x64", True)
-    yield vggt3_jax.load_model(vggt_tiny_weights, config="tiny", dtype="float64", progress=False)
-    jax.config.update("jax_enable_x64", prev)
+    with jax.enable_x64(True):
+        return vggt3_jax.load_model(vggt_tiny_weights, config="tiny", dtype="float64", progress=False)
 
 
 @pytest.mark.parametrize("case", CASES)
 def test_float64_parity(model_f64, case):
     ref = load_case("vggt_tiny", case)
-    out = _outputs(model_f64, ref)
-    assert np.asarray(out["depth"]).dtype == np.float64
-    assert np.asarray(out["intrinsic"]).dtype == np.float32  # as the official utility builds it
-    _compare(out, ref, F64_TOL[case])
+    with jax.enable_x64(True):
+        out = _outputs(model_f64, ref)
+        assert np.asarray(out["depth"]).dtype == np.float64
+        assert np.asarray(out["intrinsic"]).dtype == np.float32  # as the official utility builds it
+        compare_all(out, ref, F64_TOL[case])
 
 
 @pytest.mark.parametrize("case", CASES)
 def test_float32_parity(vggt_tiny_model, case):
+    assert not jax.config.jax_enable_x64  # float32 parity really runs in 32-bit JAX
     ref = load_case("vggt_tiny", case)
     out = _outputs(vggt_tiny_model, ref)
     assert np.asarray(out["depth"]).dtype == np.float32
-    _compare(out, ref, 2e-5)
+    compare_all(out, ref, 2e-5)
 
 
 def test_output_layout(vggt_tiny_model):
@@ -82,8 +75,13 @@ def test_output_layout(vggt_tiny_model):
     assert float(preds["depth_conf"].min()) > 1.0  # 1 + exp(.)
 
 
-def test_frames_chunk_does_not_change_outputs(vggt_tiny_model):
+def test_frames_chunk_does_not_change_outputs(model_f64):
+    """Chunking the DPT heads changes float32 round-off (1 value in 14,700 moved by 1.9e-6 on another
+    machine), so the equivalence is checked where it can be tight: float64."""
     ref = load_case("vggt_tiny", "s3_70x70")
-    a = vggt_tiny_model(ref["images"], frames_chunk=8)
-    b = vggt_tiny_model(ref["images"], frames_chunk=2)  # 3 frames: a chunk of 2 and a remainder of 1
-    np.testing.assert_allclose(np.asarray(a["depth"]), np.asarray(b["depth"]), rtol=1e-6, atol=1e-6)
+    with jax.enable_x64(True):
+        images = ref["images"].astype(np.float64)
+        a = model_f64(images, frames_chunk=8)
+        b = model_f64(images, frames_chunk=2)  # 3 frames: a chunk of 2 and a remainder of 1
+        for k in ("depth", "depth_conf", "world_points", "world_points_conf"):
+            assert rel_err(a[k], b[k]) <= 1e-12, k  # float64 round-off is ~1e-16

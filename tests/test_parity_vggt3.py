@@ -10,14 +10,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from util import CASES, assemble_weights, load_case, rel_err
+from util import CASES, assemble_weights, compare_all, load_case
 
 import vggt3_jax
-from vggt3_jax.localization import map_scene, query_scene
+from vggt3_jax import runtime
+from vggt3_jax.localization import Scene
 from vggt3_jax.ops import ttt
+from vggt3_jax.ops.rope import rope_2d
+from vggt3_jax.options import MixArgs, RunOptions
 
-ARRAYS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf", "extrinsic", "intrinsic",
-          "world_points_from_depth")
 F64_TOL = {"s3_70x70": 1e-12, "s1_70x70": 1e-12, "s3_42x70": 5e-7}
 
 
@@ -28,10 +29,8 @@ def weights(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def model_f64(weights):
-    prev = jax.config.jax_enable_x64
-    jax.config.update("jax_enable_x64", True)
-    yield vggt3_jax.load_model(weights, dtype="float64", progress=False)
-    jax.config.update("jax_enable_x64", prev)
+    with jax.enable_x64(True):
+        return vggt3_jax.load_model(weights, dtype="float64", progress=False)
 
 
 @pytest.fixture(scope="module")
@@ -42,10 +41,15 @@ def model_f32(weights):
 def _check(model, case, steps, tol):
     ref = load_case("vggt3_tiny", f"{case}_steps{steps}")
     dt = model.state["aggregator"]["camera_token"][...].dtype
-    out = vggt3_jax.with_geometry(model(ref["images"].astype(dt), ttt_steps=steps))
+    images = ref["images"].astype(dt)
+    preds, extras = runtime.run(model, "predict", images, ttt_steps=steps, internals=True)
+    out = {k: v for k, v in vggt3_jax.with_geometry(preds).items() if k != "images"}
     out["pose_enc_list"] = np.stack(out["pose_enc_list"])
-    errs = {k: rel_err(out[k], ref[k]) for k in (*ARRAYS, "pose_enc_list")}
-    assert max(errs.values()) <= tol, errs
+    agg = model.module.aggregator
+    with jax.default_matmul_precision("highest"):
+        out["dino_tokens"] = agg.dino_tokens(agg.normalize(jnp.asarray(images)))
+    out.update({f"agg_{i}": t for i, t in extras["layers"].items()})
+    compare_all(out, ref, tol)
 
 
 def test_checkpoint_is_detected_as_vggt3(model_f32):
@@ -56,12 +60,14 @@ def test_checkpoint_is_detected_as_vggt3(model_f32):
 @pytest.mark.parametrize("steps", [1, 2])
 @pytest.mark.parametrize("case", CASES)
 def test_float64_parity(model_f64, case, steps):
-    _check(model_f64, case, steps, F64_TOL[case])
+    with jax.enable_x64(True):
+        _check(model_f64, case, steps, F64_TOL[case])
 
 
 @pytest.mark.parametrize("steps", [1, 2])
 @pytest.mark.parametrize("case", CASES)
 def test_float32_parity(model_f32, case, steps):
+    assert not jax.config.jax_enable_x64
     _check(model_f32, case, steps, 2e-5)
 
 
@@ -78,7 +84,12 @@ def _layer0(model, ref):
         v_conv = attn.short_conv_qkv["2"](qkv[:, :, 2].reshape(1, 3, 30, 64), grid).reshape(1, 90, 4, 16)
         q, k, v, rates = attn.project(z, pos, grid)
         out = {"attn_in": z, "q_raw": qkv[:, :, 0], "k_raw": qkv[:, :, 1], "v_raw": qkv[:, :, 2],
-               "v_after_conv": v_conv, "lr_logits": attn.lr_fc(z)}
+               "v_after_conv": v_conv, "lr_logits": attn.lr_fc(z),
+               "q_after_conv": qkv[:, :, 0], "k_after_conv": qkv[:, :, 1]}  # the ShortConv is on V only
+        for name, t in (("q", qkv[:, :, 0]), ("k", qkv[:, :, 1])):  # the stages project() chains
+            silu = jax.nn.silu(t)
+            out[f"{name}_after_silu"] = silu
+            out[f"{name}_after_rope"] = rope_2d(silu, pos, attn.rope_freq)
         bh = lambda t: jnp.moveaxis(t[0], 1, 0)  # noqa: E731  [1, n, h, d] -> the fixture's (B·H, n, d)
         out.update(q_after_l2=bh(q), k_after_l2=bh(k), v_after_silu=bh(v))
         out.update({f"lr{j}": bh(r[..., None]) for j, r in enumerate(rates)})
@@ -92,38 +103,37 @@ def _layer0(model, ref):
                 out[f"G{j}_step{step}"], out[f"NS_G{j}_step{step}"] = g[j][0], ttt.newton_schulz(g[j])[0]
                 out[f"w{j}_step{step}"] = w[j][0]
         for steps in (1, 2):
-            o = attn(z, pos, grid=grid, ttt_steps=steps)
-            out[f"attn_out_steps{steps}"] = o
-            out[f"block_out_steps{steps}"] = blk(x, pos, grid=grid, ttt_steps=steps)
-            fitted = ttt.fit(attn.initial_weights(1, q.dtype), k, v, rates, steps, **attn.update_kw())
+            mix = MixArgs(grid=grid, opts=RunOptions(ttt_steps=steps))
+            out[f"attn_out_steps{steps}"] = attn(z, pos, mix)[0]
+            out[f"block_out_steps{steps}"] = blk(x, pos, mix)[0]
+            fitted = attn.fit(lambda w: ttt.inner_grad(w, k, v, rates), 1, q.dtype, steps)
             out[f"out_before_proj_steps{steps}"] = ttt.fast_apply(fitted, q).reshape(1, 90, 64)
-    for name in ("q_raw", "k_raw", "v_raw", "v_after_conv"):
+    for name in ("q_raw", "k_raw", "v_raw", "v_after_conv", "q_after_conv", "k_after_conv", "q_after_silu",
+                 "k_after_silu", "q_after_rope", "k_after_rope"):
         out[name] = jnp.moveaxis(out[name], 2, 1)  # the fixture holds pre-RoPE stages as (B, H, N, d)
     return out
 
 
 def test_layer0_internals_float64(model_f64):
     ref = load_case("vggt3_tiny", "layer0_s3_70x70")
-    out = _layer0(model_f64, ref)
-    errs = {k: rel_err(v, ref[k]) for k, v in out.items()}
-    assert max(errs.values()) <= 1e-12, errs
+    with jax.enable_x64(True):
+        compare_all(_layer0(model_f64, ref), ref, 1e-12, inputs=("tokens_in", "pos"))
 
 
 def test_layer0_internals_float32(model_f32):
     ref = load_case("vggt3_tiny", "layer0_s3_70x70")
     ref32 = dict(ref, tokens_in=ref["tokens_in"].astype(np.float32))
-    out = _layer0(model_f32, ref32)
-    errs = {k: rel_err(v, ref[k]) for k, v in out.items()}
-    assert max(errs.values()) <= 2e-5, errs
+    compare_all(_layer0(model_f32, ref32), ref, 2e-5, inputs=("tokens_in", "pos"))
 
 
 def _map_query(model, ref):
     dt = model.state["aggregator"]["camera_token"][...].dtype
-    scene, map_preds, map_layers = map_scene(model, ref["map_images"].astype(dt), return_internals=True)
-    q_preds, q_layers, cam = query_scene(model, scene, ref["query_images"].astype(dt), return_internals=True)
-    out = {"map_cam_tokens": scene.cam_tokens, "query_cam_tokens": cam}
+    map_preds, map_x = runtime.run(model, "map", ref["map_images"].astype(dt), internals=True)
+    scene = Scene.from_run(model, map_preds, map_x)
+    q_preds, q_x = runtime.run(model, "query", ref["query_images"].astype(dt), scene=scene, internals=True)
+    out = {"map_cam_tokens": scene.cam_tokens, "query_cam_tokens": q_x["cam_tokens"]}
     for i in range(4):
-        out[f"map_agg_{i}"], out[f"query_agg_{i}"] = map_layers[i], q_layers[i]
+        out[f"map_agg_{i}"], out[f"query_agg_{i}"] = map_x["layers"][i], q_x["layers"][i]
         out.update({f"map_state_layer{i}_w{j}": scene.fast_weights[i][j][0] for j in range(3)})
     for pre, p in (("map", map_preds), ("query", q_preds)):
         g = vggt3_jax.with_geometry(dict(p))
@@ -138,8 +148,8 @@ def _map_query(model, ref):
 def test_map_query_parity(request, dtype):
     model = request.getfixturevalue("model_f64" if dtype == "float64" else "model_f32")
     ref = load_case("vggt3_tiny", "map_query_s3_70x70")
-    out = _map_query(model, ref)
-    errs = {k: rel_err(v, ref[k]) for k, v in out.items()}
+    with jax.enable_x64(dtype == "float64"):
+        out = _map_query(model, ref)
     # pts3d: ours rounded to float32 like the reference; one float32 ulp of rounding is 6e-8 relative
-    tol = {k: (1.2e-7 if k.endswith("pts3d") else 1e-12) if dtype == "float64" else 2e-5 for k in errs}
-    assert all(errs[k] <= tol[k] for k in errs), errs
+    tol = {k: (1.2e-7 if k.endswith("pts3d") else 1e-12) if dtype == "float64" else 2e-5 for k in out}
+    compare_all(out, ref, tol, inputs=("map_images", "query_images"))

@@ -8,7 +8,7 @@ from util import assemble_weights, load_case, rel_err
 
 import vggt3_jax
 from vggt3_jax.checkpoints.convert import check, mapping
-from vggt3_jax.linearize import count, linearize, trainable_mask
+from vggt3_jax.linearization import count, linearize, trainable_mask
 from vggt3_jax.localization import Scene
 from vggt3_jax.model import _abstract
 

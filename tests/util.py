@@ -33,6 +33,21 @@ def rel_err(got, ref) -> float:
     """max|got − ref| / max|ref|: the fixture READMEs' per-array criterion."""
     got, ref = np.asarray(got, np.float64), np.asarray(ref, np.float64)
     assert got.shape == ref.shape, (got.shape, ref.shape)
-    return float(np.abs(got - ref).max() / np.abs(ref).max())
+    err = float(np.abs(got - ref).max() / np.abs(ref).max())
+    return err if np.isfinite(got).all() else float("nan")  # a non-finite output is never within a bound
 
 
+
+
+def compare_all(out: dict, ref: dict, tol, inputs=("images",)) -> dict:
+    """Every array of the fixture (but its inputs) compared, NaN-safe: a NaN error fails.
+
+    tol: a number or {key: bound}. Returns the errors.
+    """
+    missing = sorted(set(ref) - set(inputs) - set(out))
+    assert not missing, f"fixture arrays never compared: {missing}"
+    errs = {k: rel_err(out[k], ref[k]) for k in out}
+    bound = tol if isinstance(tol, dict) else dict.fromkeys(errs, tol)
+    bad = {k: e for k, e in errs.items() if not e <= bound[k]}  # `not <=` is True for NaN
+    assert not bad, f"above the bound: {bad}"
+    return errs

@@ -7,9 +7,10 @@ Field names follow the official constructor arguments so official JSON maps one 
 from __future__ import annotations
 
 import dataclasses
-import importlib
+import importlib.util
 import json
 import os
+import sys
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -123,6 +124,12 @@ class ModelConfig:
         return self.dino.patch_size
 
     @property
+    def matmul_precision(self) -> str:
+        """The precision policy, one for inference and training: fp32/fp64 models run their matmuls at
+        "highest" (true fp32, no TF32: parity with PyTorch fp32); bf16 models at "default" (bf16 operands)."""
+        return "default" if self.dtype == "bfloat16" else "highest"
+
+    @property
     def kept_layers(self) -> tuple[int, ...]:
         """Aggregator layers any head reads (the camera head reads the last one)."""
         keep = {self.aggregator.depth - 1} if self.camera_head else set()
@@ -149,22 +156,38 @@ class ModelConfig:
         return cls(**kw)
 
 
-def preset(name: str) -> ModelConfig:
-    """A named preset from the top-level `configs/` package (tiny, vggt_1b, ...)."""
-    try:
-        mod = importlib.import_module(f"configs.{name}")
-    except ModuleNotFoundError as e:
-        if e.name != f"configs.{name}":
-            raise
-        raise ValueError(f"unknown config preset {name!r}; available: {', '.join(list_presets())}") from None
-    return mod.config()
+def _preset_dir() -> str:
+    """The preset files: the repository's top-level configs/ (source and editable installs) or their copy
+    installed as vggt3_jax/presets (wheels). Loaded by path: no top-level `configs` package is installed,
+    so nothing can clash with another package of that name, and vggt3_jax never imports it by name."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    for folder in (os.path.join(here, "presets"), os.path.join(os.path.dirname(here), "configs")):
+        if os.path.isfile(os.path.join(folder, "vggt3_1b.py")):
+            return folder
+    raise RuntimeError(f"no preset folder next to {here} (expected ../configs or presets/)")
 
 
 def list_presets() -> list[str]:
-    import configs
+    return sorted(f[:-3] for f in os.listdir(_preset_dir()) if f.endswith(".py") and not f.startswith("_"))
 
-    folder = os.path.dirname(configs.__file__)
-    return sorted(f[:-3] for f in os.listdir(folder) if f.endswith(".py") and not f.startswith("_"))
+
+def preset_module(name: str):
+    """The preset file `configs/<name>.py` as a module (cached)."""
+    names = list_presets()
+    if name not in names:
+        raise ValueError(f"unknown config preset {name!r}; available: {', '.join(names)}")
+    key = f"vggt3_jax._presets.{name}"
+    if key not in sys.modules:
+        spec = importlib.util.spec_from_file_location(key, os.path.join(_preset_dir(), f"{name}.py"))
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[key] = mod
+        spec.loader.exec_module(mod)
+    return sys.modules[key]
+
+
+def preset(name: str, **kw) -> ModelConfig:
+    """A named preset (tiny, vggt_1b, ...): `configs/<name>.py`'s config(**kw)."""
+    return preset_module(name).config(**kw)
 
 
 def resolve_config(config: Any) -> ModelConfig:
@@ -196,9 +219,12 @@ def from_json_dict(d: dict, source: str = "<dict>") -> ModelConfig:
         from .official_config import from_official
 
         return from_official(d)
-    if "embed_dim" in d or "img_size" in d:  # VGGT.__init__ kwargs of a Hugging Face config.json
-        from .official_config import from_hub_kwargs
+    if {"embed_dim", "img_size", "global_attn_class"} & set(d):  # VGGT.__init__ kwargs of a hub config.json
+        from .official_config import from_hub_config
 
-        return from_hub_kwargs(d)
+        cfg, why = from_hub_config(d)
+        if cfg is None:
+            raise ValueError(f"config {source}: {why}; pass a preset name or our ModelConfig JSON instead")
+        return cfg
     raise ValueError(f"config {source}: expected our ModelConfig JSON or official constructor arguments "
                      f"(keys 'aggregator', 'camera_head', ... or 'img_size', 'embed_dim'); got keys {sorted(d)}")

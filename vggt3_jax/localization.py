@@ -1,15 +1,15 @@
 """Visual localization: fitted fast weights are a queryable scene (VGG-T³ map / query).
 
-`map` runs the model on the mapping views and keeps every TTT layer's fitted (W0, W1, W2) and the
-views' last-layer camera tokens. `query` runs new images with those weights frozen (no update), with
-the other-view camera/register tokens, and the camera head attends over [mapping ; query] camera
-tokens, so query poses come out in the mapping's frame (view 0 of the map is the world).
+`Model.map` (the runtime's "map" mode) runs the model on the mapping views and keeps every TTT
+layer's fitted (W0, W1, W2) and the views' last-layer camera tokens: a Scene. `Model.query` ("query"
+mode) runs new images with those weights frozen (no update), with the other-view camera/register
+tokens, and the camera head attends over [mapping ; query] camera tokens, so query poses come out in
+the mapping's frame (view 0 of the map is the world). This module holds the Scene data only.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import os
 import tempfile
@@ -17,12 +17,8 @@ import tempfile
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import nnx
-from jax.sharding import NamedSharding
-from jax.sharding import PartitionSpec as P
 
-from . import parallel
-from .ops.ttt import FastWeights, resolve_steps
+from .ops.ttt import FastWeights
 
 SCENE_FORMAT = 1
 
@@ -37,6 +33,16 @@ class Scene:
     config: dict  # ModelConfig.to_dict() of the model that made it
     image_size: tuple  # (H, W) of the mapping images
     ttt_steps: int
+
+    @classmethod
+    def from_run(cls, model, preds: dict, extras: dict) -> "Scene":
+        """The scene a `map` run fitted: its fast weights, camera tokens and poses, as host arrays (a
+        sharded or multi-host map gives every process the whole scene; `query` needs no mesh)."""
+        from .parallel import gather
+
+        weights, cam, pose = gather((list(extras["fast_weights"]), extras["cam_tokens"], preds["pose_enc"]))
+        return cls([FastWeights(*w) for w in weights], cam, pose, model.config.to_dict(),
+                   tuple(preds["images"].shape[-2:]), extras["ttt_steps"])
 
     @property
     def num_views(self) -> int:
@@ -82,69 +88,3 @@ class Scene:
                    tuple(meta["image_size"]), meta["ttt_steps"])
 
 
-
-@functools.partial(jax.jit, static_argnames=("graphdef", "frames_chunk", "ttt_steps", "mesh"))
-def _map(graphdef, state, images, view_mask, frames_chunk: int, ttt_steps: int, mesh=None):
-    with parallel.maybe_mesh(mesh):
-        model = nnx.merge(graphdef, state)
-        layers, weights = model.aggregator(images, ttt_steps=ttt_steps, return_weights=True, view_mask=view_mask)
-        preds = model.heads(layers, images.shape[-2:], frames_chunk, view_mask=view_mask)
-        return preds, weights, layers[model.config.aggregator.depth - 1][:, :, 0], layers
-
-
-@functools.partial(jax.jit, static_argnames=("graphdef", "frames_chunk"))
-def _query(graphdef, state, fast_weights, map_cam_tokens, images, frames_chunk: int):
-    model = nnx.merge(graphdef, state)
-    layers, _ = model.aggregator(images, first_view=False, fast_weights=fast_weights)
-    query_cam = layers[model.config.aggregator.depth - 1][:, :, 0]
-    cam = jnp.concatenate([map_cam_tokens.astype(query_cam.dtype), query_cam], axis=1)
-    preds = model.heads(layers, images.shape[-2:], frames_chunk, cam_tokens=cam)
-    s_map = map_cam_tokens.shape[1]
-    preds["pose_enc"] = preds["pose_enc"][:, s_map:]
-    preds["pose_enc_list"] = [p[:, s_map:] for p in preds["pose_enc_list"]]
-    return preds, layers, cam
-
-
-def _require_ttt(model):
-    if model.config.mixer.kind != "ttt":
-        raise ValueError(f"localization needs a TTT model (mixer 'ttt'); this model's global mixer is "
-                         f"{model.config.mixer.kind!r}")
-
-
-def map_scene(model, images, *, ttt_steps=2, frames_chunk=8, mesh=None, return_internals: bool = False):
-    """Fit on `images`; with `mesh`, the mapping views are sharded (padded with masked views) over devices."""
-    from .model import validate_images
-
-    _require_ttt(model)
-    images = validate_images(images, model.config.patch_size)
-    s = images.shape[1]
-    steps = resolve_steps(ttt_steps, s)
-    padded, mask = parallel.pad_views(images, None, parallel.padded_views(s, mesh))
-    state = model.state
-    if mesh is not None:
-        spec = NamedSharding(mesh, P("data", "views"))
-        padded, mask = parallel.global_array(padded, spec), parallel.global_array(mask, spec)
-        state = parallel.replicate(state, mesh)
-    with jax.default_matmul_precision(model.precision):
-        preds, weights, cam, layers = _map(model.graphdef, state, padded, mask, frames_chunk, steps, mesh)
-    preds = parallel.drop_padding(preds, s)
-    scene = Scene(list(weights), cam[:, :s], preds["pose_enc"], model.config.to_dict(), tuple(images.shape[-2:]),
-                  steps)
-    return (scene, preds, {i: t[:, :s] for i, t in layers.items()}) if return_internals else scene
-
-
-def query_scene(model, scene: Scene, images, *, frames_chunk=8, return_internals: bool = False):
-    from .model import validate_images
-
-    _require_ttt(model)
-    images = validate_images(images, model.config.patch_size)
-    if len(scene.fast_weights) != model.config.aggregator.depth:
-        raise ValueError(f"scene has {len(scene.fast_weights)} layers of fast weights; the model has "
-                         f"{model.config.aggregator.depth} global layers")
-    if scene.cam_tokens.shape[0] != images.shape[0]:
-        raise ValueError(f"scene batch {scene.cam_tokens.shape[0]} != query batch {images.shape[0]}")
-    with jax.default_matmul_precision(model.precision):
-        preds, layers, cam = _query(model.graphdef, model.state, scene.fast_weights, scene.cam_tokens, images,
-                                    frames_chunk)
-    preds["images"] = images
-    return (preds, layers, cam) if return_internals else preds

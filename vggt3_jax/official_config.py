@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 from .config import (AggregatorConfig, CameraHeadConfig, DinoConfig, DPTHeadConfig, MixerConfig,
-                     ModelConfig)
+                     ModelConfig, preset)
 
 _DEFAULT_LAYERS = (4, 11, 17, 23)
 
@@ -64,17 +66,32 @@ def from_official(d: dict) -> ModelConfig:
     )
 
 
-def from_hub_kwargs(d: dict) -> ModelConfig:
-    """`VGGT(img_size, patch_size, embed_dim, enable_*)` kwargs: the 1B layout with these overrides."""
-    from configs.vggt_1b import config as vggt_1b
+def from_hub_config(d: dict) -> tuple[ModelConfig | None, str | None]:
+    """A Hugging Face config.json (constructor kwargs) -> (config, None), or (None, why it is not understood).
 
-    base = vggt_1b()
+    Both published shapes: VGGT-1B's `img_size/patch_size/embed_dim` (+ `enable_*`), and VGG-T³'s,
+    whose `global_attn_class` is a hydra-style dict: its `_target_` class decides softmax or TTT.
+    Keys not listed here are ignored (the hub files carry training-only ones).
+    """
+    attn = d.get("global_attn_class")
+    target = attn.get("_target_", "") if isinstance(attn, dict) else ""
+    kind = target.rsplit(".", 1)[-1]
+    if attn is not None and kind not in ("FastWeightAttention", "Attention"):
+        return None, f"unknown global_attn_class {target or attn!r}"
     img, patch, dim = d.get("img_size", 518), d.get("patch_size", 14), d.get("embed_dim", 1024)
     if (img, patch, dim) != (518, 14, 1024):
-        raise ValueError(f"hub config with img_size={img}, patch_size={patch}, embed_dim={dim}: only the "
-                         "VGGT-1B layout (518, 14, 1024) has a known architecture; pass config= explicitly")
-    return base.replace(
-        camera_head=base.camera_head if d.get("enable_camera", True) else None,
-        depth_head=base.depth_head if d.get("enable_depth", True) else None,
-        point_head=base.point_head if d.get("enable_point", True) else None,
-    )
+        return None, f"img_size={img}, patch_size={patch}, embed_dim={dim} is not the 1B layout (518, 14, 1024)"
+    base = preset("vggt3_1b" if kind == "FastWeightAttention" else "vggt_1b")
+    try:
+        mixer = _mixer({"global_attn_class": attn}) if kind == "FastWeightAttention" else base.mixer
+    except ValueError as e:
+        return None, str(e)
+    depth = d.get("depth", base.aggregator.depth)
+    layers = tuple(d.get("intermediate_layer_idx", base.depth_head.intermediate_layer_idx))
+    if depth != base.aggregator.depth or max(layers) >= depth:
+        return None, f"depth={depth}, intermediate_layer_idx={list(layers)} is not a known layout"
+    heads = {"camera_head": d.get("enable_camera", True), "depth_head": d.get("enable_depth", True),
+             "point_head": d.get("enable_point", d.get("use_point_head", True))}
+    kw = {h: (dataclasses.replace(getattr(base, h), intermediate_layer_idx=layers) if h != "camera_head"
+              else getattr(base, h)) if on else None for h, on in heads.items()}
+    return base.replace(mixer=mixer, **kw), None

@@ -1,53 +1,61 @@
-"""Device meshes, logical-axis sharding rules, and the view-sharded pieces of the forward.
+"""Device meshes, the logical-axis sharding rules, padding, and host <-> global array helpers.
 
 The mesh has axes (data, views): batch elements (independent scenes) over `data`, the views of one
-scene over `views`. Model code names logical axes ("batch", "views", ...); RULES maps them to mesh
-axes. The forward is one jax.jit with input/output shardings over views (frame-local work is
-partitioned by XLA); the TTT update runs under jax.shard_map with an explicit psum of the fast-weight
-gradient over `views`, the only communication it needs, and the DPT heads run per device on its own
-views. Softmax mixers run sharded too, but XLA then gathers K/V across devices (O(N²) stays O(N²)).
+scene over `views`. Model code names logical axes only ("batch", "views", "tokens", ...) through a
+`Layout`, which the runtime passes down in the call options when it runs on a mesh; the mesh itself
+is JAX's (`jax.set_mesh`), never a module-level global. The TTT fit runs per device under
+`jax.shard_map` with an explicit psum of the fast-weight gradient over `views`; frame-local work is
+partitioned by XLA from the sharding constraints.
 """
 
 from __future__ import annotations
 
-import contextlib
-import contextvars
 import dataclasses
 from typing import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import nnx
 from jax.sharding import AxisType, Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-# logical axis -> mesh axis (None = replicated). A config-level table: swap it to re-shard.
+# logical axis -> mesh axis (None = replicated): the one rules table; every rule is used by some annotation
 RULES = (("batch", "data"), ("views", "views"), ("tokens", None), ("embed", None), ("heads", None))
+TOKENS = ("batch", "views", "tokens", "embed")  # [b, s, P, C] token tensors
+VIEW_TOKENS = ("batch", "views", "embed")  # [b, s, C] one token per view (camera tokens)
+FAST_WEIGHTS = ("batch", "heads", None, None)  # [b, h, d, f] fitted fast weights (replicated over views)
 
 
 @dataclasses.dataclass(frozen=True)
-class MeshContext:
-    mesh: Mesh
+class Layout:
+    """Logical axis names -> mesh axes under the active `jax.set_mesh` mesh (hashable: a jit static)."""
+
     rules: tuple = RULES
 
     def spec(self, *names) -> P:
         table = dict(self.rules)
-        return P(*(table.get(n) if n is not None else None for n in names))
+        for n in names:
+            if n is not None and n not in table:
+                raise KeyError(f"logical axis {n!r} has no rule in {self.rules}")
+        return P(*(None if n is None else table[n] for n in names))
 
-    def sharding(self, *names) -> NamedSharding:
-        return NamedSharding(self.mesh, self.spec(*names))
+    def constrain(self, x, *names):
+        return jax.lax.with_sharding_constraint(x, self.spec(*names, *([None] * (x.ndim - len(names)))))
 
-    @property
-    def views(self) -> int:
-        return self.mesh.shape["views"]
-
-    @property
-    def data(self) -> int:
-        return self.mesh.shape["data"]
+    def per_device(self, fn: Callable, args: tuple, arg_names: tuple, out_names: tuple):
+        """fn(*local args) on each device's block (shard_map over the active mesh); collectives inside
+        may name the mesh axes (lax.psum over "views")."""
+        return jax.shard_map(fn, in_specs=tuple(self.spec(*n) for n in arg_names),
+                             out_specs=tuple(self.spec(*n) for n in out_names), check_vma=False)(*args)
 
 
-_CTX: contextvars.ContextVar[MeshContext | None] = contextvars.ContextVar("vggt3_jax_mesh", default=None)
+def constrain(layout: Layout | None, x, *names):
+    """layout.constrain, or x unchanged when running on one device (layout None)."""
+    return x if layout is None else layout.constrain(x, *names)
+
+
+def psum_views(tree):
+    return jax.tree.map(lambda g: jax.lax.psum(g, "views"), tree)
 
 
 def make_mesh(views: int | None = None, data: int = 1, devices=None) -> Mesh:
@@ -76,19 +84,20 @@ def mesh_multiples(mesh: Mesh | None) -> tuple[int, int]:
     return (1, 1) if mesh is None else (mesh.shape["data"], mesh.shape["views"])
 
 
-@contextlib.contextmanager
-def use_mesh(mesh: Mesh, rules=RULES):
-    """Trace the model under `mesh` (inside jit): sharding constraints and shard_maps turn on."""
-    token = _CTX.set(MeshContext(mesh, tuple(rules)))
-    try:
-        yield _CTX.get()
-    finally:
-        _CTX.reset(token)
+def round_up(n: int, k: int) -> int:
+    return -(-n // k) * k
 
 
-def maybe_mesh(mesh: Mesh | None):
-    """use_mesh(mesh), or nothing when mesh is None."""
-    return use_mesh(mesh) if mesh is not None else contextlib.nullcontext()
+def pad_views(images, view_mask, total: int):
+    """Append masked (all-zero) views up to `total`; the reference view stays view 0 (numpy stays numpy)."""
+    b, s = images.shape[:2]
+    mask = np.ones((b, s), np.float32) if view_mask is None else view_mask
+    if total == s:
+        return images, mask
+    xp = jnp if isinstance(images, jax.Array) or isinstance(mask, jax.Array) else np
+    pad = total - s
+    images = xp.concatenate([images, xp.zeros((b, pad, *images.shape[2:]), images.dtype)], axis=1)
+    return images, xp.concatenate([mask, xp.zeros((b, pad), np.float32)], axis=1)
 
 
 def drop_padding(preds: dict, s: int) -> dict:
@@ -96,59 +105,16 @@ def drop_padding(preds: dict, s: int) -> dict:
     return {k: [a[:, :s] for a in v] if isinstance(v, list) else v[:, :s] for k, v in preds.items()}
 
 
-def current() -> MeshContext | None:
-    return _CTX.get()
-
-
-def constrain(x, *names):
-    """with_sharding_constraint by logical axis names; a no-op without an active mesh."""
-    ctx = current()
-    return x if ctx is None else jax.lax.with_sharding_constraint(x, ctx.sharding(*names))
-
-
-def shard_module_call(module: nnx.Module, fn: Callable, args: tuple, arg_names: tuple, out_names: tuple):
-    """Run fn(module, *args) -> tuple of arrays per device: module state replicated, arrays sharded.
-
-    arg_names / out_names hold one tuple of logical axis names per array (flat). Inside, collectives
-    may use the mesh axes (e.g. lax.psum over "views").
-    """
-    ctx = current()
-    graphdef, state = nnx.split(module)
-
-    def local(st, *xs):
-        return tuple(fn(nnx.merge(graphdef, st), *xs))
-
-    return jax.shard_map(local, mesh=ctx.mesh, in_specs=(P(), *(ctx.spec(*n) for n in arg_names)),
-                         out_specs=tuple(ctx.spec(*n) for n in out_names), check_vma=False)(state, *args)
-
-
-def psum_views(tree):
-    return jax.tree.map(lambda g: jax.lax.psum(g, "views"), tree)
-
-
-def padded_views(num_views: int, mesh: Mesh | None) -> int:
-    """The view count rounded up to a multiple of the mesh's views axis."""
-    if mesh is None:
-        return num_views
-    k = mesh.shape["views"]
-    return -(-num_views // k) * k
-
-
-def pad_views(images, view_mask, total: int):
-    """Append masked (all-zero) views up to `total`; the reference view stays view 0."""
-    b, s = images.shape[:2]
-    mask = jnp.ones((b, s), jnp.float32) if view_mask is None else jnp.asarray(view_mask, jnp.float32)
-    if total == s:
-        return images, mask
-    pad = total - s
-    images = jnp.concatenate([images, jnp.zeros((b, pad, *images.shape[2:]), images.dtype)], axis=1)
-    return images, jnp.concatenate([mask, jnp.zeros((b, pad), jnp.float32)], axis=1)
-
-
-def global_array(x: np.ndarray, sharding: NamedSharding) -> jax.Array:
+def global_array(x, sharding: NamedSharding) -> jax.Array:
     """A global array from a host array every process holds in full (multi-host safe)."""
     x = np.asarray(x)
     return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
+
+
+def replicate(tree, mesh: Mesh):
+    """Every leaf of `tree` fully replicated on `mesh` (multi-host safe)."""
+    sharding = NamedSharding(mesh, P())
+    return jax.tree.map(lambda a: global_array(np.asarray(a), sharding), tree)
 
 
 def gather(tree):
@@ -157,18 +123,9 @@ def gather(tree):
         return jax.tree.map(np.asarray, tree)
     from jax.experimental import multihost_utils
 
-    return jax.tree.map(lambda a: np.asarray(multihost_utils.process_allgather(a, tiled=True)), tree)
+    def one(a):  # process-local arrays (and host ones) are already whole
+        if not isinstance(a, jax.Array) or a.is_fully_addressable:
+            return np.asarray(a)
+        return np.asarray(multihost_utils.process_allgather(a, tiled=True))
 
-
-def replicate(tree, mesh: Mesh):
-    """Place every leaf of `tree` fully replicated on `mesh` (multi-host safe)."""
-    sharding = NamedSharding(mesh, P())
-    return jax.tree.map(lambda a: global_array(np.asarray(a), sharding), tree)
-
-
-def constrain_outputs(preds: dict) -> dict:
-    """Per-view outputs sharded over (batch, views): the forward's output shardings."""
-    def one(a):
-        return constrain(a, "batch", "views", *([None] * (a.ndim - 2)))
-
-    return {k: [one(a) for a in v] if isinstance(v, list) else one(v) for k, v in preds.items()}
+    return jax.tree.map(one, tree)

@@ -1,13 +1,13 @@
-"""Single-device streaming of VGG-T³ for N views beyond device memory (optionally per device of a mesh).
+"""The same network run over host minibatches of views: VGG-T³ for N views beyond device memory.
 
-Per layer, views pass through the device in minibatches of `chunk` views while the tokens of all
-views wait in host memory. The TTT layer needs its fast-weight gradient over *all* tokens, which is a
-sum, so each inner step is one pass over the minibatches accumulating G, followed by one update; the
-apply is one more pass. Only the layers the heads read are kept (on the host). Peak device memory is
-set by the minibatch, not by N. The last minibatch is padded with masked views (zero rates: they add
-exactly nothing), so every pass reuses one compiled shape.
-
-Softmax mixers cannot stream: every query needs every key at once.
+Per layer, views pass through the device(s) in minibatches while the tokens of all views wait in
+host memory. Every step is a module's own method (`Aggregator.embed`, `frame_step`, `global_grad`,
+`global_step`, `VGGT.camera`, `VGGT.dense`) jitted on that module's split state. The TTT fit is
+`FastWeightAttention.fit` with a gradient function that sums the minibatches' gradients (the fit
+is a sum over tokens), followed by one update; the apply is one more pass. Only the layers the
+heads read are kept, on the host, and every output leaves the device as it is produced. The last
+minibatch is padded with masked views (the runtime pads to a multiple of the minibatch), so every
+pass reuses one compiled shape. On a mesh, each device streams its own share of every minibatch.
 """
 
 from __future__ import annotations
@@ -18,204 +18,169 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
-
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from . import parallel
+from .nn.aggregator import frame_step, global_grad, global_step
 from .ops import ttt
 from .ops.rope import patch_positions
-
-_TOKENS = ("batch", "views", None, None)
-
-
-
-@functools.partial(jax.jit, static_argnames=("gd", "first_view", "mesh"))
-def _embed(gd, st, images, first_view: bool, mesh):
-    with parallel.maybe_mesh(mesh):
-        return nnx.merge(gd, st).embed(images, first_view)[0]
+from .options import MixArgs, RunOptions
+from .runtime import mesh_scope
 
 
-@functools.partial(jax.jit, static_argnames=("gd", "mesh"))
-def _frame(gd, st, tokens, pos, mesh):
-    with parallel.maybe_mesh(mesh):
-        b, s, p, c = tokens.shape
-        blk = nnx.merge(gd, st)
-        out = blk(tokens.reshape(b * s, p, c), jnp.broadcast_to(pos, (b * s, p, 2))).reshape(b, s, p, c)
-        return parallel.constrain(out, *_TOKENS)
+@functools.partial(jax.jit, static_argnames=("fn", "graphdef", "static", "precision"))
+def _step(fn, graphdef, state, args, static, precision):
+    """fn(module, *args, *static) for one module's split state, jitted once per shape."""
+    with jax.default_matmul_precision(precision):
+        return fn(nnx.merge(graphdef, state), *args, *static)
 
 
-def _project(blk, tokens, pos, grid):
-    b, s, p, c = tokens.shape
-    x = tokens.reshape(b, s * p, c)
-    pos = jnp.broadcast_to(jnp.tile(pos, (s, 1)), (b, s * p, 2))
-    return x, blk.attn.project(blk.norm1(x), pos, grid)
+def _embed(agg, images, first_view, layout):
+    return agg.embed(images, first_view, layout)[0]
 
 
-@functools.partial(jax.jit, static_argnames=("gd", "grid", "mesh"))
-def _grad(gd, st, tokens, pos, mask, w, grid, mesh):
-    """The fast-weight gradient of one minibatch (summed over its tokens and, under a mesh, devices)."""
-
-    def local(blk, tok, m, *fw):
-        _, (q, k, v, rates) = _project(blk, tok, pos, (tok.shape[1], *grid))
-        tm = jnp.repeat(m, tok.shape[2], axis=1)[..., None]
-        g = ttt.inner_grad(ttt.FastWeights(*fw), k, v, ttt.Rates(*(r * tm for r in rates)))
-        return tuple(parallel.psum_views(g)) if mesh is not None else tuple(g)
-
-    blk = nnx.merge(gd, st)
-    if mesh is None:
-        return ttt.FastWeights(*local(blk, tokens, mask, *w))
-    with parallel.maybe_mesh(mesh):
-        wn = ("batch", None, None, None)
-        return ttt.FastWeights(*parallel.shard_module_call(blk, local, (tokens, mask, *w),
-                                                          (_TOKENS, ("batch", "views"), wn, wn, wn), (wn,) * 3))
+def _mix(mask_bs, w, grid, opts, p):
+    return MixArgs(token_mask=jnp.repeat(mask_bs, p, axis=1), fast_weights=w, grid=grid, opts=opts)
 
 
-@functools.partial(jax.jit, static_argnames=("gd", "grid", "mesh"))
-def _apply(gd, st, tokens, pos, w, grid, mesh):
-    with parallel.maybe_mesh(mesh):
-        blk = nnx.merge(gd, st)
-        b, s, p, c = tokens.shape
-        x, (q, _, _, _) = _project(blk, tokens, pos, (s, *grid))
-        out = blk.finish(x, blk.attn.output(w, q)).reshape(b, s, p, c)
-        return parallel.constrain(out, *_TOKENS)
+def _grad(block, tokens, pos, mask, w, grid, opts):
+    return global_grad(block, tokens, pos, _mix(mask, None, grid, opts, tokens.shape[2]), w)
 
 
-@functools.partial(jax.jit, static_argnames=("norm_kw",))
-def _update(w, g, ref, norm_kw):
-    return ttt.muon_update(w, g, ref, **dict(norm_kw))
+def _apply(block, tokens, pos, mask, w, grid, opts):
+    return global_step(block, tokens, pos, _mix(mask, w, grid, opts, tokens.shape[2]))[0]
 
 
-@functools.partial(jax.jit, static_argnames=("gd", "hw", "frames_chunk", "mesh"))
-def _dpt_heads(gd, st, layers, hw, frames_chunk: int, mesh):
-    with parallel.maybe_mesh(mesh):
-        model = nnx.merge(gd, st)
-        out = {}
-        from .nn.vggt import _dpt
-
-        psi = model.aggregator.patch_start_idx
-        if model.config.depth_head:
-            out["depth"], out["depth_conf"] = _dpt(model.depth_head, layers, hw, psi, frames_chunk)
-        if model.config.point_head:
-            out["world_points"], out["world_points_conf"] = _dpt(model.point_head, layers, hw, psi, frames_chunk)
-        return out
+def _update(attn, w, g, ref):
+    return ttt.muon_update(w, g, ref, **attn.update_kw())
 
 
-@functools.partial(jax.jit, static_argnames=("gd",))
-def _camera(gd, st, cam_tokens, view_mask):
-    model = nnx.merge(gd, st)
-    pose_list = model.camera_head(cam_tokens, view_mask=view_mask)
-    return {"pose_enc": pose_list[-1], "pose_enc_list": pose_list}
+def _camera(module, cam, mask):
+    return module.camera(cam, mask)
 
 
-class _Host:
-    """Minibatches of a [b, N, ...] array kept on the host; each goes to the device when needed."""
+def _dense(module, layers, hw, opts):
+    return module.dense(layers, hw, opts)
 
-    def __init__(self, sharding):
-        self.sharding = sharding
+
+class _Device:
+    """Minibatch transfers (explicit, multi-host safe) and jitted module steps, with the peak device
+    memory XLA assigns to any step run (compiled memory analysis) recorded in `peak_bytes`."""
+
+    def __init__(self, mesh, precision: str, measure: bool):
+        self.mesh, self.precision, self.measure, self.peak_bytes = mesh, precision, measure, 0
+        self.sharding = None if mesh is None else NamedSharding(mesh, P("data", "views"))
+        self._compiled = {}
 
     def up(self, x):
-        return jnp.asarray(x) if self.sharding is None else parallel.global_array(x, self.sharding)
+        return jax.device_put(x) if self.sharding is None else parallel.global_array(x, self.sharding)
 
     def down(self, x):
-        return np.asarray(x) if self.sharding is None else parallel.gather(x)
+        return parallel.gather(x)
+
+    def run(self, fn, module, *args, static=()):
+        gd, st = nnx.split(module)
+        if not self.measure:
+            return _step(fn, gd, st, args, static, self.precision)
+        key = (fn, gd, static, str(jax.tree.map(lambda a: (a.shape, a.dtype, getattr(a, "sharding", None)),
+                                                (st, args))))
+        if key not in self._compiled:
+            self._compiled[key] = _step.lower(fn, gd, st, args, static, self.precision).compile()
+            self.peak_bytes = max(self.peak_bytes, compiled_bytes(self._compiled[key]))
+        return self._compiled[key](st, args)
+
+    def replicated(self, x):
+        if self.mesh is None:
+            return jax.device_put(x)
+        return parallel.global_array(x, NamedSharding(self.mesh, P()))
 
 
-def stream_forward(model, images, *, chunk: int, ttt_steps: int, view_mask=None, frames_chunk: int = 8,
-                   mesh=None) -> dict:
-    """The forward of `model` (a TTT model) with views streamed in minibatches of `chunk` views
-    (per device of `mesh`, if given). Equals the in-memory forward."""
-    cfg = model.config
-    if cfg.mixer.kind != "ttt":
-        raise ValueError(f"stream_chunk needs a TTT model: a {cfg.mixer.kind!r} global mixer attends over all "
-                         "views at once and cannot stream; run it in memory or sharded (mesh=)")
-    if chunk < 1:
-        raise ValueError(f"stream_chunk must be a positive number of views, got {chunk}")
-    module = model.module
-    agg = module.aggregator
-    b, s, _, hh, ww = images.shape
-    per_step = chunk * (mesh.shape["views"] if mesh is not None else 1)
-    total = -(-s // per_step) * per_step
-    padded, mask = parallel.pad_views(jnp.asarray(images), view_mask, total)
-    padded, mask = np.asarray(padded), np.asarray(mask)
-    host = _Host(None if mesh is None else NamedSharding(mesh, P("data", "views")))
-    grid = (hh // cfg.patch_size, ww // cfg.patch_size, agg.patch_start_idx)
-    pos = jnp.asarray(patch_positions(*grid))
-    spans = [(j, j + per_step) for j in range(0, total, per_step)]
-    gd, st = nnx.split(agg)
-    tokens = [host.down(_embed(gd, st, host.up(padded[:, a:e]), a == 0, mesh)) for a, e in spans]
-    kept = {}
-    for i in range(cfg.aggregator.depth):
-        fgd, fst = nnx.split(agg.frame_blocks[i])
-        tokens = [host.down(_frame(fgd, fst, host.up(t), pos, mesh)) for t in tokens]
-        frame_out = tokens if i in agg.kept_layers else None
-        tokens = _global_layer(agg.global_blocks[i], tokens, mask, spans, pos, grid, ttt_steps, host, mesh)
-        if frame_out is not None:
-            kept[i] = [np.concatenate([f, t], axis=-1) for f, t in zip(frame_out, tokens)]
-    return _heads(module, kept, mask, spans, (hh, ww), frames_chunk, host, mesh, s)
-
-
-def _global_layer(blk, tokens, mask, spans, pos, grid, steps, host, mesh):
-    gd, st = nnx.split(blk)
-    b = tokens[0].shape[0]
-    w = blk.attn.initial_weights(b, jnp.promote_types(tokens[0].dtype, jnp.float32))
-    ref = ttt.FastWeights(*(ttt.col_norms(t) for t in w))
-    norm_kw = tuple(sorted(blk.attn.update_kw().items()))
-    for _ in range(steps):
-        g = None
-        for t, (a, e) in zip(tokens, spans):
-            part = _grad(gd, st, host.up(t), pos, host.up(mask[:, a:e]), w, grid, mesh)
-            g = part if g is None else jax.tree.map(jnp.add, g, part)
-        w = _update(w, g, ref, norm_kw)
-    return [host.down(_apply(gd, st, host.up(t), pos, w, grid, mesh)) for t in tokens]
-
-
-def _heads(module, kept, mask, spans, hw, frames_chunk, host, mesh, s):
-    cfg = module.config
-    gd, st = nnx.split(module)
-    out = {}
-    if cfg.camera_head:
-        last = np.concatenate([c[:, :, 0] for c in kept[cfg.aggregator.depth - 1]], axis=1)
-        out.update(_camera(gd, st, jnp.asarray(last), jnp.asarray(mask)))
-    dense = [_dpt_heads(gd, st, {i: host.up(kept[i][j]) for i in kept}, hw, frames_chunk, mesh)
-             for j in range(len(spans))]
-    for k in dense[0]:
-        out[k] = jnp.asarray(np.concatenate([host.down(d[k]) for d in dense], axis=1))
-    out = parallel.drop_padding(out, s)
-    return out
-
-
-
-def _bytes(compiled) -> int:
+def compiled_bytes(compiled) -> int:
+    """Device bytes of one compiled program: arguments + outputs + temporaries − aliased."""
     m = compiled.memory_analysis()
     return int(m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes - m.alias_size_in_bytes)
 
 
-def device_bytes(model, images_shape, *, chunk: int, frames_chunk: int = 8) -> int:
-    """XLA's peak device memory of the largest streamed step (one minibatch of `chunk` views), in bytes.
+def stream(model, mode: str, inp, chunk: int, opts: RunOptions, mesh=None, stats: dict | None = None):
+    """(predictions, extras) of `forward(mode)` with views streamed `chunk` per device at a time.
 
-    Weights, the minibatch's inputs/outputs and temporaries; independent of the total view count.
+    inp: the runtime's padded host inputs (views a multiple of chunk × the mesh's views axis).
+    Outputs are host numpy arrays. stats (a dict) receives `peak_device_bytes`.
     """
-    cfg, module = model.config, model.module
+    cfg = model.config
+    module = nnx.merge(model.graphdef, model.placed_state(mesh))
     agg = module.aggregator
-    b, _, _, hh, ww = images_shape
-    grid = (hh // cfg.patch_size, ww // cfg.patch_size, agg.patch_start_idx)
-    p, c = grid[2] + grid[0] * grid[1], cfg.aggregator.embed_dim
-    dt = jnp.float32
-    sds = jax.ShapeDtypeStruct
-    tok, pos = sds((b, chunk, p, c), dt), sds((p, 2), jnp.int32)
-    blk = agg.global_blocks[0]
-    w = jax.eval_shape(lambda: blk.attn.initial_weights(b, dt))
-    gd, st = nnx.split(agg)
-    fgd, fst = nnx.split(agg.frame_blocks[0])
-    bgd, bst = nnx.split(blk)
-    mgd, mst = nnx.split(module)
-    layers = {i: sds((b, chunk, p, 2 * c), dt) for i in agg.kept_layers}
-    steps = [
-        _embed.lower(gd, st, sds((b, chunk, 3, hh, ww), dt), True, None),
-        _frame.lower(fgd, fst, tok, pos, None),
-        _grad.lower(bgd, bst, tok, pos, sds((b, chunk), dt), w, grid, None),
-        _apply.lower(bgd, bst, tok, pos, w, grid, None),
-        _dpt_heads.lower(mgd, mst, layers, (hh, ww), frames_chunk, None),
-    ]
-    return max(_bytes(s.compile()) for s in steps)
+    dev = _Device(mesh, cfg.matmul_precision, stats is not None)
+    images, mask = np.asarray(inp.images), np.asarray(inp.view_mask)
+    b, total, _, hh, ww = images.shape
+    per_step = chunk * parallel.mesh_multiples(mesh)[1]
+    spans = [(j, j + per_step) for j in range(0, total, per_step)]
+    grid = (per_step, hh // cfg.patch_size, ww // cfg.patch_size, agg.patch_start_idx)
+    pos = jax.device_put(np.asarray(patch_positions(*grid[1:])))
+    first = mode != "query"
+    with mesh_scope(mesh):
+        tokens = [dev.down(dev.run(_embed, agg, dev.up(images[:, a:e]), static=(first and a == 0, opts.layout)))
+                  for a, e in spans]
+        kept, weights = {}, []
+        for i in range(cfg.aggregator.depth):
+            fblk, gblk = agg.frame_blocks[i], agg.global_blocks[i]
+            tokens = [dev.down(dev.run(frame_step, fblk, dev.up(t), pos, static=(opts,))) for t in tokens]
+            frame_out = tokens if i in agg.kept_layers else None
+            w = inp.fast_weights[i] if mode == "query" else _fit(dev, gblk, tokens, mask, spans, pos, grid, opts)
+            weights.append(w)
+            tokens = [dev.down(dev.run(_apply, gblk, dev.up(t), pos, dev.up(mask[:, a:e]), w, static=(grid, opts)))
+                      for t, (a, e) in zip(tokens, spans)]
+            if frame_out is not None:
+                kept[i] = [np.concatenate([f, t], axis=-1) for f, t in zip(frame_out, tokens)]
+        preds, extras = _heads(dev, module, mode, kept, mask, spans, (hh, ww), opts, inp)
+    if mode == "map":
+        extras["fast_weights"] = weights
+    if opts.internals:
+        extras["layers"] = {i: np.concatenate(v, axis=1) for i, v in kept.items()}
+    if stats is not None:
+        stats["peak_device_bytes"] = dev.peak_bytes
+    return preds, extras
+
+
+def _fit(dev, blk, tokens, mask, spans, pos, grid, opts):
+    """FastWeightAttention.fit with G summed over the host minibatches (one pass per inner step)."""
+    b = tokens[0].shape[0]
+    attn = blk.attn
+
+    def grad_fn(w):
+        g = None
+        for t, (a, e) in zip(tokens, spans):
+            part = dev.run(_grad, blk, dev.up(t), pos, dev.up(mask[:, a:e]), w, static=(grid, opts))
+            g = part if g is None else jax.tree.map(jnp.add, g, part)
+        return g
+
+    def update(w, g, ref):
+        return dev.run(_update, attn, w, g, ref)
+
+    dtype = jnp.promote_types(tokens[0].dtype, jnp.float32)
+    return attn.fit(grad_fn, b, dtype, opts.ttt_steps, update=update)
+
+
+def _heads(dev, module, mode, kept, mask, spans, hw, opts, inp):
+    cfg = module.config
+    preds, extras = {}, {}
+    if cfg.camera_head:
+        cam = np.concatenate([c[:, :, 0] for c in kept[cfg.aggregator.depth - 1]], axis=1)
+        cam_mask = mask
+        if mode == "query":
+            map_cam = np.asarray(inp.map_cam_tokens).astype(cam.dtype)
+            cam = np.concatenate([map_cam, cam], axis=1)
+            cam_mask = np.concatenate([np.ones(map_cam.shape[:2], mask.dtype), mask], axis=1)
+        # the camera head attends over all views' camera tokens: one [b, N, 2C] step
+        out = dev.down(dev.run(_camera, module, dev.replicated(cam), dev.replicated(cam_mask)))
+        s_map = cam.shape[1] - mask.shape[1]
+        preds["pose_enc"] = out["pose_enc"][:, s_map:]
+        preds["pose_enc_list"] = [p[:, s_map:] for p in out["pose_enc_list"]]
+        if mode != "predict":
+            extras["cam_tokens"] = cam
+    dense = [dev.down(dev.run(_dense, module, {i: dev.up(kept[i][j]) for i in kept}, static=(hw, opts)))
+             for j in range(len(spans))]
+    for k in (dense[0] if dense else {}):
+        preds[k] = np.concatenate([d[k] for d in dense], axis=1)
+    return preds, extras

@@ -14,11 +14,11 @@ from .blocks import Attention, Block
 from .dino import DinoVisionTransformer
 from .layers import Precision
 from .mixers import make_global_mixer
+from ..options import MixArgs, RunOptions
 
 # ImageNet statistics; float32 values as the official (non-persistent) buffers hold them
 _RESNET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 _RESNET_STD = np.array([0.229, 0.224, 0.225], np.float32)
-_TOKENS = ("batch", "views", None, None)  # logical axes of [b, s, P, C] token tensors
 
 
 def special_tokens(tok_12xc, b: int, s: int, first_view: bool = True):
@@ -60,60 +60,39 @@ class Aggregator(nnx.Module):
         """Final-LN DINO patch tokens [b·s, h·w, C] of normalised images."""
         return self.patch_embed(x_bshw3.reshape(-1, *x_bshw3.shape[2:]))
 
-    def embed(self, images_bs3hw, first_view: bool = True):
+    def embed(self, images_bs3hw, first_view: bool = True, layout=None):
         """Images in [0, 1] -> initial tokens [b, s, P, C] ([cam, reg×R, patches]) and positions [P, 2]."""
         b, s, _, hh, ww = images_bs3hw.shape
         patches = self.dino_tokens(self.normalize(images_bs3hw))
         patches = patches.reshape(b, s, *patches.shape[1:]).astype(self.camera_token[...].dtype)
         cam = special_tokens(self.camera_token[...], b, s, first_view)
         reg = special_tokens(self.register_token[...], b, s, first_view)
-        tokens = parallel.constrain(jnp.concatenate([cam, reg, patches], axis=2), *_TOKENS)
+        tokens = parallel.constrain(layout, jnp.concatenate([cam, reg, patches], axis=2), *parallel.TOKENS)
         pos = patch_positions(hh // self.patch_size, ww // self.patch_size, self.patch_start_idx)
         return tokens, pos
 
-    def frame_block(self, i: int, tokens_bspc, pos_p2, remat: str | None = None):
-        b, s, p, c = tokens_bspc.shape
-        pos = jnp.broadcast_to(pos_p2, (b * s, p, 2))
-        out = _call(self.frame_blocks[i], tokens_bspc.reshape(b * s, p, c), pos, remat).reshape(b, s, p, c)
-        return parallel.constrain(out, *_TOKENS)
+    def mix_args(self, i: int, shape, grid_hw, opts: RunOptions, view_mask=None, fast_weights=None) -> MixArgs:
+        """What global mixer i gets for tokens of `shape` [b, s, P, C] on an h×w patch grid."""
+        _, s, p, _ = shape
+        return MixArgs(token_mask=None if view_mask is None else jnp.repeat(view_mask, p, axis=1),
+                       fast_weights=None if fast_weights is None else fast_weights[i],
+                       grid=(s, *grid_hw, self.patch_start_idx), opts=opts)
 
-    def global_block(self, i: int, tokens_bspc, pos_p2, remat: str | None = None, **mixer_kw):
-        """Global block i over all views' tokens; returns tokens, or (tokens, fast weights) for a TTT mixer."""
-        b, s, p, c = tokens_bspc.shape
-        pos = jnp.broadcast_to(jnp.tile(pos_p2, (s, 1)), (b, s * p, 2))
-        out = _call(self.global_blocks[i], tokens_bspc.reshape(b, s * p, c), pos, remat, **mixer_kw)
-        out, aux = out if isinstance(out, tuple) else (out, None)
-        out = parallel.constrain(out.reshape(b, s, p, c), *_TOKENS)
-        return out if aux is None else (out, aux)
+    def __call__(self, images_bs3hw, opts: RunOptions, view_mask=None, fast_weights=None, first_view: bool = True):
+        """-> ({layer: [b, s, P, 2C] = concat(frame out, global out)} for the kept layers only, the
+        per-layer fitted fast weights (a list, empty for softmax mixers)).
 
-    def mixer_kwargs(self, i: int, shape, grid_hw, *, ttt_steps=1, view_mask=None, fast_weights=None, grad_reduce=None,
-                     return_weights=False) -> dict:
-        """Keyword arguments of global mixer i for tokens of `shape` [b, s, P, C] on an h×w patch grid."""
-        b, s, p, _ = shape
-        kw = {}
-        if view_mask is not None:
-            kw["token_mask"] = jnp.repeat(view_mask, p, axis=1)  # [b, s·P]
-        if self.is_ttt:
-            kw.update(grid=(s, *grid_hw, self.patch_start_idx), ttt_steps=ttt_steps, grad_reduce=grad_reduce,
-                      fast_weights=None if fast_weights is None else fast_weights[i], return_weights=return_weights)
-        return kw
-
-    def __call__(self, images_bs3hw, first_view: bool = True, remat: str | None = None, **opts):
-        """-> {layer: [b, s, P, 2C] = concat(frame out, global out)} for the kept layers only, plus the
-        per-layer fitted fast weights (a list, empty for softmax mixers).
-
-        opts: ttt_steps, view_mask [b, s] (1 real, 0 padding), fast_weights (frozen, per layer),
-        grad_reduce (cross-device sum of TTT gradients), return_weights. remat: a jax.checkpoint_policies
-        name to rematerialise every block with in the backward pass (training).
+        view_mask [b, s] (1 real, 0 padding); fast_weights: frozen, per layer (localization queries);
+        first_view False gives every view the other-view camera/register tokens.
         """
-        tokens, pos = self.embed(images_bs3hw, first_view)
+        tokens, pos = self.embed(images_bs3hw, first_view, opts.layout)
         grid_hw = tuple(d // self.patch_size for d in images_bs3hw.shape[-2:])
         out, weights = {}, []
         for i in range(len(self.frame_blocks)):
-            tokens = self.frame_block(i, tokens, pos, remat)
+            tokens = frame_step(self.frame_blocks[i], tokens, pos, opts)
             frame_out = tokens
-            res = self.global_block(i, tokens, pos, remat, **self.mixer_kwargs(i, tokens.shape, grid_hw, **opts))
-            tokens, w = res if isinstance(res, tuple) else (res, None)
+            mix = self.mix_args(i, tokens.shape, grid_hw, opts, view_mask, fast_weights)
+            tokens, w = global_step(self.global_blocks[i], tokens, pos, mix)
             if w is not None:
                 weights.append(w)
             if i in self.kept_layers:
@@ -121,17 +100,38 @@ class Aggregator(nnx.Module):
         return out, weights
 
 
-_ARRAY_KW = ("token_mask", "fast_weights")
+def frame_step(block, tokens_bspc, pos_p2, opts: RunOptions):
+    """A frame block: attention within each view."""
+    b, s, p, c = tokens_bspc.shape
+    pos = jnp.broadcast_to(pos_p2, (b * s, p, 2))
+    out, _ = _call(block, tokens_bspc.reshape(b * s, p, c), pos, None, opts.remat)
+    return parallel.constrain(opts.layout, out.reshape(b, s, p, c), *parallel.TOKENS)
 
 
-def _call(block, x, pos, remat: str | None, **kw):
-    """block(x, pos, **kw), rematerialised under the named checkpoint policy when `remat` is set."""
+def global_positions(pos_p2, b: int, s: int):
+    return jnp.broadcast_to(jnp.tile(pos_p2, (s, 1)), (b, s * pos_p2.shape[0], 2))
+
+
+def global_step(block, tokens_bspc, pos_p2, mix: MixArgs):
+    """A global block over all views' tokens -> (tokens, the mixer's aux: fitted fast weights or None)."""
+    b, s, p, c = tokens_bspc.shape
+    out, aux = _call(block, tokens_bspc.reshape(b, s * p, c), global_positions(pos_p2, b, s), mix, mix.opts.remat)
+    return parallel.constrain(mix.opts.layout, out.reshape(b, s, p, c), *parallel.TOKENS), aux
+
+
+def global_grad(block, tokens_bspc, pos_p2, mix: MixArgs, w):
+    """The TTT gradient of these views' tokens alone at fast weights w (one streamed minibatch)."""
+    b, s, p, c = tokens_bspc.shape
+    return block.attn.grad(block.norm1(tokens_bspc.reshape(b, s * p, c)), global_positions(pos_p2, b, s), mix, w)
+
+
+def _call(block, x, pos, mix, remat: str | None):
+    """block(x, pos, mix), rematerialised under the named checkpoint policy when `remat` is set."""
     if remat is None:
-        return block(x, pos, **kw)
+        return block(x, pos, mix)
     graphdef, state = nnx.split(block)
-    arrays = {k: kw.pop(k) for k in _ARRAY_KW if kw.get(k) is not None}
 
-    def run(st, x, pos, arrays):
-        return nnx.merge(graphdef, st)(x, pos, **kw, **arrays)
+    def run(st, x, pos, mix):
+        return nnx.merge(graphdef, st)(x, pos, mix)
 
-    return jax.checkpoint(run, policy=getattr(jax.checkpoint_policies, remat))(state, x, pos, arrays)
+    return jax.checkpoint(run, policy=getattr(jax.checkpoint_policies, remat))(state, x, pos, mix)

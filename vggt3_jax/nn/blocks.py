@@ -8,6 +8,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from ..ops.attention import entropy_scale, sdpa
+from ..options import MixArgs
 from ..ops.rope import rope_2d
 from .layers import LayerScale, Mlp, Precision, layer_norm, linear
 
@@ -36,8 +37,10 @@ class Attention(nnx.Module):
         qkv = self.qkv(x_bnd).reshape(b, n, 3, self.num_heads, d // self.num_heads)
         return qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
 
-    def __call__(self, x_bnd, pos_bn2=None, token_mask=None):
-        """token_mask [b, n] (1 = real): padded tokens are excluded as keys (their own outputs are dropped)."""
+    def __call__(self, x_bnd, pos_bn2=None, mix: MixArgs | None = None):
+        """-> (out, None), the shape every token mixer returns. mix.token_mask [b, n] (1 = real): padded
+        tokens are excluded as keys (their own outputs are dropped)."""
+        token_mask = None if mix is None else mix.token_mask
         b, n, d = x_bnd.shape
         q, k, v = self.qkv_heads(x_bnd)
         if self.qk_norm:
@@ -48,7 +51,7 @@ class Attention(nnx.Module):
             n_real = n if token_mask is None else jnp.sum(token_mask, axis=-1).astype(q.dtype)
             q = q * jnp.reshape(entropy_scale(n_real, self.entropy_ref), (-1, 1, 1, 1)).astype(q.dtype)
         o = sdpa(q, k, v, scale=1.0 / math.sqrt(d // self.num_heads), dtype=self.dtype, key_mask=token_mask)
-        return self.proj(o.reshape(b, n, d))
+        return self.proj(o.reshape(b, n, d)), None
 
 
 class Block(nnx.Module):
@@ -63,12 +66,11 @@ class Block(nnx.Module):
         self.mlp = Mlp(dim, int(dim * mlp_ratio), dim, prec, rngs, ffn_bias)
         self.ls2 = LayerScale(dim, init_values, prec)
 
-    def __call__(self, x, pos=None, **mixer_kw):
-        """-> x, or (x, aux) when the mixer returns (out, aux) (a TTT layer returning its fast weights)."""
-        y = self.attn(self.norm1(x), pos, **mixer_kw)
-        y, aux = y if isinstance(y, tuple) else (y, None)
-        x = self.finish(x, y)
-        return x if aux is None else (x, aux)
+    def __call__(self, x, pos=None, mix: MixArgs | None = None):
+        """-> (x, aux): aux is what the mixer returns beside its output (a TTT layer's fitted fast
+        weights; None for softmax attention)."""
+        y, aux = self.attn(self.norm1(x), pos, mix)
+        return self.finish(x, y), aux
 
     def finish(self, x, mixer_out):
         """The rest of the block once the token mixer has run on norm1(x)."""

@@ -8,6 +8,7 @@ from flax import nnx
 
 from ..config import CameraHeadConfig
 from ..ops.activations import activate_pose
+from ..options import MixArgs
 from .blocks import Attention, Block
 from .layers import Mlp, Precision, layer_norm, linear
 
@@ -37,6 +38,7 @@ class CameraHead(nnx.Module):
         cfg = self.cfg
         b, s, _ = cam_tokens_bsc.shape
         tokens = self.token_norm(cam_tokens_bsc)
+        mix = MixArgs(token_mask=view_mask)
         pred, outs = None, []
         for _ in range(num_iterations or cfg.num_iterations):
             # the modulation reads the raw (pre-activation) running sum, detached as in the official code
@@ -45,7 +47,7 @@ class CameraHead(nnx.Module):
             shift, scale, gate = jnp.split(self.poseLN_modulation["1"](jax.nn.silu(self.embed_pose(inp))), 3, -1)
             h = gate * (self.adaln_norm(tokens) * (1 + scale) + shift) + tokens
             for blk in self.trunk:  # softmax attention across the s views
-                h = blk(h, token_mask=view_mask)
+                h, _ = blk(h, mix=mix)
             delta = self.pose_branch(self.trunk_norm(h))
             pred = delta if pred is None else pred + delta
             outs.append(activate_pose(pred, cfg.trans_act, cfg.quat_act, cfg.fl_act))

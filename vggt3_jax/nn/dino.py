@@ -60,5 +60,5 @@ class DinoVisionTransformer(nnx.Module):
         reg = jnp.broadcast_to(self.register_tokens[...], (n, *self.register_tokens.shape[1:]))
         x = jnp.concatenate([x[:, :1], reg, x[:, 1:]], axis=1)  # registers get no position embedding
         for blk in self.blocks:
-            x = blk(x)
+            x, _ = blk(x)
         return self.norm(x)[:, 1 + reg.shape[1]:]

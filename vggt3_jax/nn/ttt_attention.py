@@ -12,6 +12,7 @@ from .. import parallel
 from ..config import AggregatorConfig, MixerConfig
 from ..ops import ttt
 from ..ops.rope import rope_2d
+from ..options import MixArgs
 from .layers import Precision, linear
 
 
@@ -65,8 +66,11 @@ class FastWeightAttention(nnx.Module):
         if mixer.short_conv_size:
             self.short_conv_qkv = nnx.Dict({"2": ShortConv(c, mixer.short_conv_size, prec, rngs)})  # V only
 
-    def project(self, x_bnd, pos_bn2, grid):
-        """-> q, k (SiLU, RoPE, L2), v (ShortConv, SiLU) [b, n, h, d] and per-token rates [b, n, h] (fp32)."""
+    def project(self, x_bnd, pos_bn2, grid, token_mask=None):
+        """-> q, k (SiLU, RoPE, L2), v (ShortConv, SiLU) [b, n, h, d] and per-token rates [b, n, h] (fp32).
+
+        token_mask [b, n] (1 real, 0 padding) zeroes padded tokens' rates: they add exactly nothing to G.
+        """
         b, n, c = x_bnd.shape
         h, s = self.num_heads, grid[0]
         qkv = self.qkv(x_bnd).reshape(b, n, 3, h, c // h)
@@ -81,7 +85,10 @@ class FastWeightAttention(nnx.Module):
         k = k / (jnp.linalg.norm(k, axis=-1, keepdims=True) + eps)
         lr = jax.nn.softplus(self.lr_fc(x_bnd).astype(dt) + inv_softplus(self.cfg.base_lr))
         lr = lr.reshape(b, n, 3, h)  # columns j·H + h: (lrs h), lrs outer
-        return q, k, v, ttt.Rates(lr[:, :, 0], lr[:, :, 1], lr[:, :, 2])
+        rates = ttt.Rates(lr[:, :, 0], lr[:, :, 1], lr[:, :, 2])
+        if token_mask is not None:
+            rates = ttt.Rates(*(r * token_mask[..., None].astype(r.dtype) for r in rates))
+        return q, k, v, rates
 
     def initial_weights(self, b: int, dtype) -> ttt.FastWeights:
         return ttt.FastWeights(*(jnp.broadcast_to(w[...].astype(dtype), (b, *w.shape))
@@ -92,48 +99,56 @@ class FastWeightAttention(nnx.Module):
         return dict(scale=cfg.update_scale, ns_steps=cfg.ns_steps, ns_coeffs=cfg.ns_coeffs, ns_eps=cfg.ns_eps,
                     norm_eps=cfg.weight_norm_eps)
 
+    def fit(self, grad_fn, b: int, dtype, steps: int, update=None) -> ttt.FastWeights:
+        """The fitted fast weights from the initial ones; grad_fn(W) is G over all tokens (see ttt.fit)."""
+        return ttt.fit(self.initial_weights(b, dtype), grad_fn, steps, update, **self.update_kw())
+
     def output(self, w: ttt.FastWeights, q_bnhd):
         b, n, h, d = q_bnhd.shape
         return self.proj(ttt.fast_apply(w, q_bnhd).reshape(b, n, h * d))
 
-    def __call__(self, x_bnd, pos_bn2, *, grid, ttt_steps: int = 1, token_mask=None, fast_weights=None,
-                 grad_reduce=None, return_weights: bool = False):
-        """Fit the fast weights on all tokens (unless `fast_weights` are given, frozen) and apply them to q.
+    def __call__(self, x_bnd, pos_bn2, mix: MixArgs):
+        """-> (out, fast weights): fit on all tokens (unless mix.fast_weights are given, frozen), apply to q.
 
-        token_mask [b, n] (1 real, 0 padding) zeroes padded tokens' rates: they add exactly nothing to G.
-        Under an active mesh (vggt3_jax.parallel) each device fits on its own views and the gradients
-        are summed across devices before Newton–Schulz.
+        On a mesh (mix.opts.layout) each device fits on its own views and the gradients are summed
+        across devices before Newton–Schulz.
         """
-        if parallel.current() is not None and grad_reduce is None:
-            out, w = self._sharded(x_bnd, pos_bn2, grid, ttt_steps, token_mask, fast_weights)
-        else:
-            out, w = self.local(x_bnd, pos_bn2, grid, ttt_steps, token_mask, fast_weights, grad_reduce)
-        return (out, w) if return_weights else out
+        def local(x, pos, mask, frozen, reduce):
+            q, k, v, rates = self.project(x, pos, _local_grid(mix.grid, x.shape[1]), mask)
+            w = frozen if frozen is not None else self.fit(
+                lambda w: reduce(ttt.inner_grad(w, k, v, rates)), x.shape[0], q.dtype, mix.opts.ttt_steps)
+            return self.output(w, q), w
 
-    def local(self, x_bnd, pos_bn2, grid, ttt_steps, token_mask=None, fast_weights=None, grad_reduce=None):
-        q, k, v, rates = self.project(x_bnd, pos_bn2, grid)
-        if token_mask is not None:
-            rates = ttt.Rates(*(r * token_mask[..., None].astype(r.dtype) for r in rates))
-        if fast_weights is None:
-            w0 = self.initial_weights(x_bnd.shape[0], q.dtype)
-            fast_weights = ttt.fit(w0, k, v, rates, ttt_steps, grad_reduce, **self.update_kw())
-        return self.output(fast_weights, q), fast_weights
+        return self._per_device(local, mix, x_bnd, pos_bn2, mix.fast_weights, out_tokens=True)
 
-    def _sharded(self, x_bnd, pos_bn2, grid, ttt_steps, token_mask, fast_weights):
-        ctx = parallel.current()
-        if grid[0] % ctx.views:
-            raise ValueError(f"{grid[0]} views do not split over {ctx.views} devices (pad them first)")
-        local_grid = (grid[0] // ctx.views, *grid[1:])
-        mask = jnp.ones(x_bnd.shape[:2], x_bnd.dtype) if token_mask is None else token_mask
-        tok, w_names = ("batch", "views", None), ("batch", None, None, None)
-        frozen = () if fast_weights is None else tuple(fast_weights)
+    def grad(self, x_bnd, pos_bn2, mix: MixArgs, w: ttt.FastWeights) -> ttt.FastWeights:
+        """G of these tokens only (summed over devices on a mesh): one minibatch's share when streaming."""
+        def local(x, pos, mask, w, reduce):
+            _, k, v, rates = self.project(x, pos, _local_grid(mix.grid, x.shape[1]), mask)
+            return None, reduce(ttt.inner_grad(w, k, v, rates))
 
-        def fn(mod, x, pos, m, *fw):
-            out, w = mod.local(x, pos, local_grid, ttt_steps, m, ttt.FastWeights(*fw) if fw else None,
-                               parallel.psum_views)
-            return (out, *w)
+        return self._per_device(local, mix, x_bnd, pos_bn2, w, out_tokens=False)[1]
 
-        out, *w = parallel.shard_module_call(self, fn, (x_bnd, pos_bn2, mask, *frozen),
-                                             (tok, tok, ("batch", "views"), *(w_names,) * len(frozen)),
-                                             (tok, w_names, w_names, w_names))
-        return out, ttt.FastWeights(*w)
+    def _per_device(self, local, mix: MixArgs, x, pos, w, out_tokens: bool):
+        """local(x, pos, mask, w, reduce) -> (tokens | None, weights), on one device or per device of the
+        mesh with the gradient reduce a psum over views."""
+        layout = mix.opts.layout
+        if layout is None:
+            return local(x, pos, mix.token_mask, w, lambda g: g)
+        mask = jnp.ones(x.shape[:2], jnp.float32) if mix.token_mask is None else mix.token_mask
+        tok, fw = ("batch", "views", "embed"), parallel.FAST_WEIGHTS
+        w_args = () if w is None else tuple(w)
+
+        def fn(x, pos, m, *ws):
+            out, w_out = local(x, pos, m, ttt.FastWeights(*ws) if ws else None, parallel.psum_views)
+            return (out, *w_out) if out_tokens else tuple(w_out)
+
+        res = layout.per_device(fn, (x, pos, mask, *w_args), (tok, tok[:2], tok[:2], *(fw,) * len(w_args)),
+                                ((tok,) if out_tokens else ()) + (fw,) * 3)
+        return (res[0], ttt.FastWeights(*res[1:])) if out_tokens else (None, ttt.FastWeights(*res))
+
+
+def _local_grid(grid, n_local: int):
+    """The (s, h, w, patch_start) grid of a device's own views, from its token count."""
+    _, hp, wp, ps = grid
+    return (n_local // (hp * wp + ps), hp, wp, ps)

@@ -10,6 +10,7 @@ from .aggregator import Aggregator
 from .camera_head import CameraHead
 from .dpt import DPTHead
 from .layers import KeyStream, Precision
+from ..options import RunOptions
 
 
 class VGGT(nnx.Module):
@@ -26,38 +27,48 @@ class VGGT(nnx.Module):
         if cfg.point_head:
             self.point_head = DPTHead(cfg.point_head, heads, rngs)
 
-    def heads(self, layers: dict, hw: tuple[int, int], frames_chunk: int = 8, cam_tokens=None,
-              view_mask=None) -> dict:
+    def heads(self, layers: dict, hw: tuple[int, int], opts: RunOptions, cam_tokens=None, view_mask=None) -> dict:
         """Predictions from the kept aggregator layers; `cam_tokens` overrides the camera head's input."""
-        cfg, out = self.config, {}
-        pdt = self.aggregator.camera_token[...].dtype
-        layers = {i: t.astype(pdt) for i, t in layers.items()}
-        psi = self.aggregator.patch_start_idx
+        cfg = self.config
+        out = {}
         if cfg.camera_head:
             cam = layers[cfg.aggregator.depth - 1][:, :, 0] if cam_tokens is None else cam_tokens
-            pose_list = self.camera_head(cam, view_mask=view_mask)
-            out["pose_enc"], out["pose_enc_list"] = pose_list[-1], pose_list
-        if cfg.depth_head:
-            out["depth"], out["depth_conf"] = _dpt(self.depth_head, layers, hw, psi, frames_chunk)
-        if cfg.point_head:
-            out["world_points"], out["world_points_conf"] = _dpt(self.point_head, layers, hw, psi, frames_chunk)
+            out.update(self.camera(cam, view_mask))
+        out.update(self.dense(layers, hw, opts))
         return out
 
-    def __call__(self, images_bs3hw, frames_chunk: int = 8, **opts) -> dict:
-        """opts: ttt_steps, view_mask, grad_reduce (see Aggregator)."""
-        layers, _ = self.aggregator(images_bs3hw, **opts)
-        return self.heads(layers, images_bs3hw.shape[-2:], frames_chunk, view_mask=opts.get("view_mask"))
+    def camera(self, cam_tokens_bsc, view_mask=None) -> dict:
+        """The camera head over all views' last-layer camera tokens [b, s, 2C]."""
+        pose_list = self.camera_head(cam_tokens_bsc.astype(self.param_dtype), view_mask=view_mask)
+        return {"pose_enc": pose_list[-1], "pose_enc_list": pose_list}
+
+    def dense(self, layers: dict, hw: tuple[int, int], opts: RunOptions) -> dict:
+        """The DPT depth and point heads; frames are independent, so on a mesh each device runs its own."""
+        layers = {i: t.astype(self.param_dtype) for i, t in layers.items()}
+        out = {}
+        for name, keys in (("depth_head", ("depth", "depth_conf")),
+                           ("point_head", ("world_points", "world_points_conf"))):
+            if getattr(self.config, name):
+                out.update(zip(keys, _dpt(getattr(self, name), layers, hw, self.aggregator.patch_start_idx, opts)))
+        return out
+
+    @property
+    def param_dtype(self):
+        return self.aggregator.camera_token[...].dtype
+
+    def __call__(self, images_bs3hw, opts: RunOptions, view_mask=None) -> dict:
+        layers, _ = self.aggregator(images_bs3hw, opts, view_mask)
+        return self.heads(layers, images_bs3hw.shape[-2:], opts, view_mask=view_mask)
 
 
-def _dpt(head: DPTHead, layers: dict, hw, psi: int, frames_chunk: int):
-    """A DPT head; under a mesh each device runs it on its own views (frames are independent)."""
-    if parallel.current() is None:
-        return head(layers, hw, psi, frames_chunk)
+def _dpt(head: DPTHead, layers: dict, hw, psi: int, opts: RunOptions):
+    if opts.layout is None:
+        return head(layers, hw, psi, opts.frames_chunk)
     idx = head.cfg.intermediate_layer_idx
-    tok = ("batch", "views", None, None)
 
-    def fn(h, *ls):
-        return h(dict(zip(idx, ls)), hw, psi, frames_chunk)
+    def fn(*ls):
+        return head(dict(zip(idx, ls)), hw, psi, opts.frames_chunk)
 
-    return parallel.shard_module_call(head, fn, tuple(layers[i] for i in idx), (tok,) * len(idx),
-                                      (("batch", "views", None, None, None), tok))
+    tok = parallel.TOKENS
+    return opts.layout.per_device(fn, tuple(layers[i] for i in idx), (tok,) * len(idx),
+                                  (("batch", "views", None, None, None), ("batch", "views")))

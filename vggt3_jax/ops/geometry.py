@@ -101,3 +101,13 @@ def unproject_depth_map_to_point_map(depth, extrinsic, intrinsic):
     c2w = closed_form_inverse_se3(extrinsic)
     rot, t = c2w[..., None, None, :3, :3], c2w[..., None, None, :3, 3]
     return jnp.einsum("...ij,...j->...i", rot, cam.astype(rot.dtype)) + t
+
+
+def with_geometry(preds: dict) -> dict:
+    """`preds` plus extrinsic, intrinsic and world_points_from_depth, computed as the official utilities do."""
+    hw = preds["depth"].shape[-3:-1] if "depth" in preds else preds["images"].shape[-2:]
+    extrinsic, intrinsic = pose_encoding_to_extri_intri(preds["pose_enc"], hw)
+    out = dict(preds, extrinsic=extrinsic, intrinsic=intrinsic)
+    if "depth" in preds:
+        out["world_points_from_depth"] = unproject_depth_map_to_point_map(preds["depth"], extrinsic, intrinsic)
+    return out

@@ -123,27 +123,18 @@ def muon_update(w: FastWeights, g: FastWeights, ref_norms: FastWeights, *, scale
     return FastWeights(*(one(*t) for t in zip(w, g, ref_norms)))
 
 
-def fit(w_init: FastWeights, k, v, rates: Rates, steps: int, grad_reduce: Callable | None = None,
-        **update_kw) -> FastWeights:
-    """`steps` inner steps; each gradient uses the previous step's weights over all tokens.
+def fit(w_init: FastWeights, grad_fn: Callable[[FastWeights], FastWeights], steps: int,
+        update: Callable | None = None, **update_kw) -> FastWeights:
+    """`steps` inner steps; each gradient G = grad_fn(W) is over all tokens of all views at the previous W.
 
-    `grad_reduce` sums partial gradients across devices (a `lax.psum` under shard_map): the only
-    communication distributed TTT needs.
+    grad_fn is where the execution differs and nothing else does: one local `inner_grad` (one device),
+    the same plus a `lax.psum` over the views axis (sharded: the only communication distributed TTT
+    needs), or a sum over host minibatches (streaming). `update` (default `muon_update`) may be a jitted
+    copy of it when the loop runs eagerly.
     """
     ref = FastWeights(*(col_norms(t) for t in w_init))
+    update = update or (lambda w, g, r: muon_update(w, g, r, **update_kw))
     w = w_init
     for _ in range(steps):
-        g = inner_grad(w, k, v, rates)
-        if grad_reduce is not None:
-            g = grad_reduce(g)
-        w = muon_update(w, g, ref, **update_kw)
+        w = update(w, grad_fn(w), ref)
     return w
-
-
-def resolve_steps(ttt_steps, num_views: int) -> int:
-    """1 | 2 | "auto" (= 2 + N//1000, the official heuristic for N views)."""
-    if ttt_steps == "auto":
-        return 2 + num_views // 1000
-    if isinstance(ttt_steps, bool) or not isinstance(ttt_steps, int) or ttt_steps < 0:
-        raise ValueError(f"ttt_steps must be a non-negative int or 'auto', got {ttt_steps!r}")
-    return ttt_steps

@@ -15,8 +15,9 @@ from flax import nnx
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from .. import parallel
-from ..model import Model, build_model, load_model
+from .. import parallel, runtime
+from ..checkpoints.load import load_model
+from ..model import Model, build_model
 from .data import Batches, prefetch
 from .step import TrainConfig, make_step, optimizer, split
 
@@ -31,7 +32,7 @@ def init_model(init: str, config, seed: int = 0, mixer: str = "ttt") -> Model:
     From scratch the global mixer is `mixer` (ttt, or a softmax variant for the VGGT baseline).
     """
     from ..config import MixerConfig, resolve_config
-    from ..linearize import linearize, ttt_config
+    from ..linearization import linearize, ttt_config
 
     if init == "scratch":
         cfg = resolve_config(config)
@@ -111,8 +112,9 @@ class Trainer:
         bar = tqdm(total=steps, initial=self.step, desc="training", disable=not (progress and lead))
         with open(self.metrics_path, "a") if lead else open(os.devnull, "w") as log:
             for step, batch in prefetch(self.data, self.step, steps):
-                self.train, self.opt_state, m = self.step_fn(self.train, self.opt_state, self.frozen, self.rest,
-                                                             self._put(batch))
+                with runtime.mesh_scope(self.mesh):
+                    self.train, self.opt_state, m = self.step_fn(self.train, self.opt_state, self.frozen, self.rest,
+                                                                 self._put(batch))
                 m = {k: float(v) for k, v in jax.device_get(m).items()}
                 bad = [k for k, v in m.items() if not math.isfinite(v)]
                 if bad:
@@ -137,7 +139,7 @@ class Trainer:
 
     def _put(self, batch: dict) -> dict:
         if self.mesh is None:
-            return batch
+            return jax.device_put(batch)
         spec = NamedSharding(self.mesh, P("data", "views"))
         return {k: parallel.global_array(v, spec) for k, v in batch.items()}
 

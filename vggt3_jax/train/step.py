@@ -4,16 +4,16 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import re
 
 import jax
 import jax.numpy as jnp
 import optax
 from flax import nnx
 
+from .. import parallel, runtime
+from ..linearization import TRAINABLE
+from ..options import TRAIN_TTT_STEPS, RunOptions
 from .losses import total_loss
-
-TRAINABLE = re.compile(r"^aggregator/global_blocks/\d+/attn/(qkv|proj|lr_fc|short_conv_qkv)/")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -30,7 +30,7 @@ class TrainConfig:
     eps: float = 1e-6
     clip: float = 1.0
     trainable: str = "ttt"  # "ttt": global attention only (the paper); "all": everything (from scratch)
-    ttt_steps: int = 1
+    ttt_steps: int = TRAIN_TTT_STEPS
     remat: str | None = "nothing_saveable"  # jax.checkpoint_policies name per block, or None
 
 
@@ -69,15 +69,17 @@ def _norm(tree):
 def make_step(graphdef, tx, cfg: TrainConfig, mesh=None):
     """step(train, opt_state, frozen, rest, batch) -> (train, opt_state, metrics); frozen/rest unchanged.
 
-    With `mesh`, the batch is sharded over (data, views) and the TTT fit runs per device with a psum of
-    its fast-weight gradients, exactly as in sharded inference; parameters stay replicated.
+    The loss reads the runtime's own `forward` (the inference network, precision policy included).
+    With `mesh`, call the step under `jax.set_mesh(mesh)` (`Trainer` does): the batch is sharded over
+    (data, views) and the TTT fit runs per device with a psum of its fast-weight gradients, exactly as
+    in sharded inference; parameters stay replicated.
     """
-    from .. import parallel
+    opts = RunOptions(ttt_steps=cfg.ttt_steps, remat=cfg.remat, layout=parallel.Layout() if mesh else None)
 
     def loss_fn(train, frozen, rest, batch):
-        model = nnx.merge(graphdef, train, frozen, rest)
-        with parallel.maybe_mesh(mesh):
-            preds = model(batch["images"], ttt_steps=cfg.ttt_steps, view_mask=batch["view_mask"], remat=cfg.remat)
+        module = nnx.merge(graphdef, train, frozen, rest)
+        inputs = runtime.Inputs(batch["images"], batch["view_mask"])
+        preds, _ = runtime.forward(module, "predict", inputs, opts)
         return total_loss(preds, batch)
 
     @functools.partial(jax.jit, donate_argnums=(0, 1))

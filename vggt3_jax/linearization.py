@@ -15,8 +15,8 @@ import re
 import jax
 from flax import nnx
 
-from .config import MixerConfig, ModelConfig, resolve_config
-from .model import Model, load_model
+from .config import MixerConfig, ModelConfig
+from .model import Model
 from .nn.layers import KeyStream
 from .nn.vggt import VGGT
 
@@ -38,6 +38,8 @@ def _path(p) -> str:
 
 def linearize(source, config=None, *, seed: int = 0, dtype: str = "float32") -> Model:
     """A VGG-T³ Model initialised from a VGGT Model or checkpoint path (`load_model` formats)."""
+    from .checkpoints.load import load_model
+
     vggt = source if isinstance(source, Model) else load_model(source, config, dtype=dtype, progress=False)
     if vggt.config.mixer.kind == "ttt":
         raise ValueError("linearize expects a VGGT (softmax) model; this one is already VGG-T³")
@@ -67,4 +69,4 @@ def count(model: Model, mask=None) -> tuple[int, int]:
     return sum(s for s, f in zip(sizes, flags) if f), sum(sizes)
 
 
-__all__ = ["linearize", "trainable_mask", "ttt_config", "count", "resolve_config"]
+__all__ = ["linearize", "trainable_mask", "ttt_config", "count"]
