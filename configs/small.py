@@ -1,8 +1,7 @@
 """A small VGGT (embed 256, 8 alternating blocks, 8 heads, 224 px) for scaling benchmarks on a CPU:
 big enough that matmuls dominate, small enough for 2 cores. `small_ttt` is its VGG-T³ counterpart."""
 
-from vggt3_jax.config import (AggregatorConfig, CameraHeadConfig, DinoConfig, DPTHeadConfig, MixerConfig,
-                              ModelConfig)
+from vggt3_jax.config import AggregatorConfig, CameraHeadConfig, DinoConfig, DPTHeadConfig, MixerConfig, ModelConfig
 
 
 def config(mixer: str = "softmax") -> ModelConfig:

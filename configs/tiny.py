@@ -1,7 +1,6 @@
 """The tiny VGGT of the test fixtures (embed 64, 4 blocks, DINO depth 2, 70 px): for tests and demos."""
 
-from vggt3_jax.config import (AggregatorConfig, CameraHeadConfig, DinoConfig, DPTHeadConfig, MixerConfig,
-                              ModelConfig)
+from vggt3_jax.config import AggregatorConfig, CameraHeadConfig, DinoConfig, DPTHeadConfig, MixerConfig, ModelConfig
 
 
 def config(mixer: str = "softmax") -> ModelConfig:

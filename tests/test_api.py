@@ -6,6 +6,7 @@ import pytest
 from util import load_case, rel_err
 
 import vggt3_jax
+from vggt3_jax.options import RunOptions
 
 BF16_BOUND = 5e-2  # measured ≤ 1.1e-2 relative to max|fp32| on the tiny fixture; bf16 operands carry 3 digits
 
@@ -13,7 +14,7 @@ BF16_BOUND = 5e-2  # measured ≤ 1.1e-2 relative to max|fp32| on the tiny fixtu
 def test_bf16_mode_stays_near_fp32(vggt_tiny_model):
     ref = load_case("vggt_tiny", "s3_42x70")
     bf16 = vggt_tiny_model.astype("bfloat16")
-    assert bf16.config.dtype == "bfloat16" and bf16.precision == "default"
+    assert bf16.config.dtype == "bfloat16" and bf16.config.matmul_precision == "default"
     a, b = vggt_tiny_model(ref["images"]), bf16(ref["images"])
     for k in ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf"):
         assert b[k].dtype == np.float32, k  # heads run in fp32, as the official autocast recipe
@@ -24,7 +25,7 @@ def test_bf16_mode_stays_near_fp32(vggt_tiny_model):
 def test_bf16_keeps_fp32_residual_stream(vggt_tiny_model):
     bf16 = vggt_tiny_model.astype("bfloat16").module
     x = np.asarray(load_case("vggt_tiny", "s1_70x70")["images"])
-    layers, _ = jax.jit(lambda m, im: m.aggregator(im))(bf16, x)
+    layers, _ = jax.jit(lambda m, im: m.aggregator(im, RunOptions()))(bf16, x)
     assert all(v.dtype == np.float32 for v in layers.values())
 
 

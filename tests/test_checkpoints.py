@@ -14,8 +14,8 @@ from util import SHARED, fixture_path, load_case, rel_err
 import vggt3_jax
 from vggt3_jax.checkpoints import saved
 from vggt3_jax.checkpoints.convert import CheckpointMismatchError, check, convert, mapping
+from vggt3_jax.checkpoints.load import abstract_module as _abstract
 from vggt3_jax.checkpoints.readers import StateDict, read_state_dict
-from vggt3_jax.model import _abstract
 
 
 def _spec_shapes(name):

@@ -3,8 +3,14 @@
 import jax.numpy as jnp
 import numpy as np
 
-from vggt3_jax.ops.geometry import (closed_form_inverse_se3, extri_intri_to_pose_encoding, mat_to_quat,
-                                    pose_encoding_to_extri_intri, quat_to_mat, unproject_depth_map_to_point_map)
+from vggt3_jax.ops.geometry import (
+    closed_form_inverse_se3,
+    extri_intri_to_pose_encoding,
+    mat_to_quat,
+    pose_encoding_to_extri_intri,
+    quat_to_mat,
+    unproject_depth_map_to_point_map,
+)
 
 RNG = np.random.default_rng(1)
 

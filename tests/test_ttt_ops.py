@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from vggt3_jax.ops import ttt
+from vggt3_jax.options import resolve_steps
 
 B, N, H, D, F = 2, 37, 3, 8, 24  # odd sizes to catch axis mix-ups
 
@@ -63,7 +64,7 @@ def test_newton_schulz_matches_optax_and_is_scale_invariant(shape):
 def test_update_keeps_initial_column_norms_and_ascends_the_dot_product():
     w, k, v, rates = _problem(dtype=np.float32)
     ref = ttt.FastWeights(*(ttt.col_norms(t) for t in w))
-    fitted = ttt.fit(w, k, v, rates, steps=2)
+    fitted = ttt.fit(w, lambda w: ttt.inner_grad(w, k, v, rates), steps=2)
     for f, r in zip(fitted, ref):  # exactly c·n/(n + 1e-5) for a pre-renorm column norm n ~ 1
         np.testing.assert_allclose(np.asarray(ttt.col_norms(f)), np.asarray(r), rtol=2e-5)
 
@@ -92,7 +93,7 @@ def test_outer_gradient_flows_through_the_inner_update(x64):
 
 
 def test_resolve_steps():
-    assert ttt.resolve_steps(1, 5) == 1 and ttt.resolve_steps("auto", 999) == 2
-    assert ttt.resolve_steps("auto", 2500) == 4
+    assert resolve_steps(1, 5) == 1 and resolve_steps("auto", 999) == 2
+    assert resolve_steps("auto", 2500) == 4
     with pytest.raises(ValueError, match="ttt_steps"):
-        ttt.resolve_steps("3", 10)
+        resolve_steps("3", 10)

@@ -8,9 +8,9 @@ from util import assemble_weights, load_case, rel_err
 
 import vggt3_jax
 from vggt3_jax.checkpoints.convert import check, mapping
+from vggt3_jax.checkpoints.load import abstract_module as _abstract
 from vggt3_jax.linearization import count, linearize, trainable_mask
 from vggt3_jax.localization import Scene
-from vggt3_jax.model import _abstract
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +59,8 @@ def test_trainable_mask_is_the_global_attention_only(model):
     assert trainable == 4 * per_layer and total == model.num_params() - 3 * 4 * (4 * 16 * 64)  # buffers: not Params
     flat = {"/".join(map(str, p)): v for p, v in nnx.to_flat_state(trainable_mask(model))}
     assert flat["aggregator/global_blocks/2/attn/qkv/kernel"] and flat["aggregator/global_blocks/3/attn/lr_fc/bias"]
-    assert not flat["aggregator/global_blocks/2/mlp/fc1/kernel"] and not flat["aggregator/frame_blocks/0/attn/qkv/kernel"]
+    assert not flat["aggregator/global_blocks/2/mlp/fc1/kernel"]
+    assert not flat["aggregator/frame_blocks/0/attn/qkv/kernel"]
     assert not flat["camera_head/embed_pose/kernel"] and not flat["aggregator/global_blocks/0/norm1/scale"]
 
 

@@ -10,8 +10,13 @@ from .config import ModelConfig, list_presets, preset, resolve_config
 from .linearization import linearize, trainable_mask
 from .localization import Scene
 from .model import Model, build_model
-from .ops.geometry import (closed_form_inverse_se3, extri_intri_to_pose_encoding, pose_encoding_to_extri_intri,
-                           unproject_depth_map_to_point_map, with_geometry)
+from .ops.geometry import (
+                           closed_form_inverse_se3,
+                           extri_intri_to_pose_encoding,
+                           pose_encoding_to_extri_intri,
+                           unproject_depth_map_to_point_map,
+                           with_geometry,
+)
 from .options import INFER_TTT_STEPS, TRAIN_TTT_STEPS, RunOptions
 from .parallel import gather, make_mesh
 from .reconstruction import Reconstruction, reconstruct

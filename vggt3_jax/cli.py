@@ -11,28 +11,19 @@ import os
 import resource
 import sys
 import time
-import warnings
+
+from .cli_common import UsageError, add_run_args, parse_mesh, parse_steps, run_command, with_mixer
 
 COMMANDS = ("reconstruct", "localize", "convert", "view")
 DEMO_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "demo")  # model/ and example/
 
 
-class UsageError(ValueError):
-    pass
-
-
 def _add_model_args(p):
-    p.add_argument("--checkpoint", help="weights file (.safetensors/.pt), Hugging Face folder or saved model "
-                                        "(default: the bundled demo model)")
-    p.add_argument("--config", help="preset name or JSON file (as load_model takes it)")
+    add_run_args(p, checkpoint_help="weights file (.safetensors/.pt), Hugging Face folder or saved model "
+                                    "(default: the bundled demo model)")
     p.add_argument("--model", choices=["vggt", "vggt3", "auto"], default="auto",
                    help="the kind of model the checkpoint must be (default: whatever it is)")
-    p.add_argument("--mixer", choices=["softmax", "softmax_entropy", "ttt"],
-                   help="global mixer (softmax_entropy: VGGT with entropy-scaled attention)")
     p.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32")
-    p.add_argument("--ttt-steps", default="2", help="TTT inner steps: 1, 2 or auto")
-    p.add_argument("--mesh", help="shard views over devices: V (views) or DxV (data×views), e.g. 8 or 1x8")
-    p.add_argument("--stream-chunk", type=int, help="stream views through the device(s) this many at a time")
     p.add_argument("--mode", choices=["crop", "pad"], default="crop", help="official preprocessing mode")
     p.add_argument("--fps", type=float, default=1.0, help="frames per second sampled from videos")
     p.add_argument("--size", type=int, default=None, help="model-input width (crop) or long side (pad), a "
@@ -67,28 +58,12 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _mesh(spec: str | None):
-    if not spec:
-        return None
-    from vggt3_jax.parallel import mesh_from_spec
-
-    return mesh_from_spec(spec)  # a bad spec: a ValueError naming --mesh, reported as one line
-
-
 def _size(size: int | None) -> int | None:
     if size is None:
         return None
     if size < 14 or size % 14:
         raise UsageError(f"--size {size}: expected a positive multiple of 14 (the patch size), e.g. 518")
     return size
-
-
-def _steps(s: str):
-    if s == "auto":
-        return s
-    if s not in ("0", "1", "2", "3", "4"):
-        raise UsageError(f"--ttt-steps {s!r}: expected 1, 2 or auto")
-    return int(s)
 
 
 def load(args):
@@ -106,14 +81,7 @@ def load(args):
     kind = "vggt3" if model.config.mixer.kind == "ttt" else "vggt"
     if args.model != "auto" and args.model != kind:
         raise UsageError(f"{ckpt}: this is a {kind} checkpoint; --model {args.model} expected a {args.model} one")
-    if args.mixer and (args.mixer == "ttt") != (kind == "vggt3"):
-        raise UsageError(f"--mixer {args.mixer} does not fit the {kind} checkpoint {ckpt}")
-    if args.mixer and args.mixer != model.config.mixer.kind:  # softmax <-> softmax_entropy share all tensors
-        import dataclasses
-
-        model = model.with_config(model.config.replace(mixer=dataclasses.replace(model.config.mixer,
-                                                                                 kind=args.mixer)))
-    return model
+    return with_mixer(model, args.mixer, ckpt)
 
 
 def _peak_rss_gib() -> float:
@@ -133,7 +101,7 @@ def cmd_reconstruct(args) -> int:
     if not 0 <= args.conf_percentile <= 100:
         raise UsageError(f"--conf-percentile {args.conf_percentile}: expected a percentile in [0, 100]")
     export.check_writable(args.output)
-    steps, mesh, _ = _steps(args.ttt_steps), _mesh(args.mesh), _size(args.size)
+    steps, mesh, _ = parse_steps(args.ttt_steps), parse_mesh(args.mesh), _size(args.size)
     files, _ = list_inputs(args.inputs)  # bad paths are reported before any model is loaded
     t0 = time.time()
     model = load(args)  # also settles --size
@@ -167,8 +135,9 @@ def cmd_localize(args) -> int:
     c2w = np.asarray(vggt3_jax.closed_form_inverse_se3(preds["extrinsic"]))[0]
     out_dir = args.output or os.path.dirname(os.path.abspath(path))
     export.check_writable(out_dir)
-    poses = [dict(name=f.name, world_from_cam=c2w[i].tolist(), cam_from_world=np.asarray(preds["extrinsic"])[0, i]
-                  .tolist(), intrinsic_model=np.asarray(preds["intrinsic"])[0, i].tolist()) for i, f in enumerate(frames)]
+    ext, K = np.asarray(preds["extrinsic"])[0], np.asarray(preds["intrinsic"])[0]
+    poses = [dict(name=f.name, world_from_cam=c2w[i].tolist(), cam_from_world=ext[i].tolist(),
+                  intrinsic_model=K[i].tolist()) for i, f in enumerate(frames)]
     with export.staged_output(out_dir) as tmp:
         export.write_json(os.path.join(tmp, "poses.json"), {"frame": "the scene's world (its first mapping view)",
                                                             "queries": poses})
@@ -204,23 +173,5 @@ def main(argv=None) -> int:
     if not argv or (argv[0] not in COMMANDS and argv[0] not in ("-h", "--help")):
         argv = ["reconstruct", *argv]
     args = build_parser().parse_args(argv)
-    from vggt3_jax.checkpoints.convert import CheckpointMismatchError
-    from vggt3_jax.data.images import InputError
-
-    fmt = warnings.formatwarning
-    warnings.formatwarning = lambda msg, *a, **k: f"warning: {msg}\n"  # one line, no source excerpt
-    try:
-        with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", category=DeprecationWarning)
-            return {"reconstruct": cmd_reconstruct, "localize": cmd_localize, "convert": cmd_convert,
-                    "view": cmd_view}[args.command](args)
-    except (InputError, UsageError, CheckpointMismatchError, FileNotFoundError, FileExistsError, ImportError) as e:
-        print("error: " + "; ".join(line.strip() for line in str(e).splitlines()), file=sys.stderr)
-        return 2
-    except ValueError as e:  # validation of shapes, configs, scenes: one line (VGGT3_DEBUG=1 re-raises)
-        if os.environ.get("VGGT3_DEBUG"):
-            raise
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    finally:
-        warnings.formatwarning = fmt
+    return run_command({"reconstruct": cmd_reconstruct, "localize": cmd_localize, "convert": cmd_convert,
+                        "view": cmd_view}[args.command], args)

@@ -138,14 +138,14 @@ class ModelConfig:
                 keep.update(head.intermediate_layer_idx)
         return tuple(sorted(keep))
 
-    def replace(self, **kw) -> "ModelConfig":
+    def replace(self, **kw) -> ModelConfig:
         return dataclasses.replace(self, **kw)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "ModelConfig":
+    def from_dict(cls, d: dict) -> ModelConfig:
         subs = {"dino": DinoConfig, "aggregator": AggregatorConfig, "camera_head": CameraHeadConfig,
                 "depth_head": DPTHeadConfig, "point_head": DPTHeadConfig, "mixer": MixerConfig}
         kw = {}

@@ -6,33 +6,14 @@ when all of them succeeded, so a failure leaves no partial outputs.
 
 from __future__ import annotations
 
-import contextlib
-import json
 import os
-import shutil
-import tempfile
 
 import cv2
 import numpy as np
 
+from .atomic import staged_dir, write_json  # noqa: F401  (write_json: the exports' JSON writer)
 
-@contextlib.contextmanager
-def staged_output(out_dir: str):
-    """Yield a temporary folder next to `out_dir`; on success move its files into `out_dir`."""
-    out_dir = os.path.abspath(out_dir)
-    parent = os.path.dirname(out_dir)
-    os.makedirs(parent, exist_ok=True)
-    tmp = tempfile.mkdtemp(prefix=f".{os.path.basename(out_dir)}.partial-", dir=parent)
-    try:
-        yield tmp
-        os.makedirs(out_dir, exist_ok=True)
-        for root, _, files in os.walk(tmp):
-            rel = os.path.relpath(root, tmp)
-            os.makedirs(os.path.join(out_dir, rel), exist_ok=True)
-            for f in files:
-                os.replace(os.path.join(root, f), os.path.join(out_dir, rel, f))
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+staged_output = staged_dir  # the folder writer of every export
 
 
 def check_writable(out_dir: str):
@@ -136,8 +117,3 @@ def write_colmap(folder: str, names, orig_hw, K_orig, extrinsic, xyz, rgb, uv_or
             rec.add_point3D(np.asarray(xyz[j], np.float64), track, np.asarray(rgb[j], np.uint8))
     rec.write(folder)
     return rec
-
-
-def write_json(path: str, obj):
-    with open(path, "w") as f:
-        json.dump(obj, f, indent=1)

@@ -12,12 +12,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import tempfile
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .atomic import atomic_file
 from .ops.ttt import FastWeights
 
 SCENE_FORMAT = 1
@@ -35,7 +35,7 @@ class Scene:
     ttt_steps: int
 
     @classmethod
-    def from_run(cls, model, preds: dict, extras: dict) -> "Scene":
+    def from_run(cls, model, preds: dict, extras: dict) -> Scene:
         """The scene a `map` run fitted: its fast weights, camera tokens and poses, as host arrays (a
         sharded or multi-host map gives every process the whole scene; `query` needs no mesh)."""
         from .parallel import gather
@@ -58,20 +58,12 @@ class Scene:
             arrays.update({f"layer{i}_w{j}": np.asarray(t) for j, t in enumerate(w)})
         meta = dict(format=SCENE_FORMAT, config=self.config, image_size=list(self.image_size),
                     ttt_steps=self.ttt_steps, num_layers=len(self.fast_weights))
-        folder = os.path.dirname(os.path.abspath(path))
-        os.makedirs(folder, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=".tmp-scene-", suffix=".npz", dir=folder)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, meta=np.asarray(json.dumps(meta)), **arrays)
-            os.replace(tmp, path)
-        except BaseException:
-            os.unlink(tmp)
-            raise
+        with atomic_file(path, "wb") as f:
+            np.savez(f, meta=np.asarray(json.dumps(meta)), **arrays)
         return path
 
     @classmethod
-    def load(cls, path: str) -> "Scene":
+    def load(cls, path: str) -> Scene:
         path = os.fspath(path)
         if not os.path.isfile(path):
             raise FileNotFoundError(f"scene file {path!r} does not exist")

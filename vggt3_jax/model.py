@@ -56,12 +56,12 @@ class Model:
             self._placed[mesh] = parallel.replicate(self.state, mesh)
         return self._placed[mesh]
 
-    def astype(self, dtype: str) -> "Model":
+    def astype(self, dtype: str) -> Model:
         """The same weights with another compute dtype (float32 | bfloat16 | float64)."""
         check_dtype(dtype)
         return self.with_config(self.config.replace(dtype=dtype))
 
-    def with_config(self, cfg: ModelConfig) -> "Model":
+    def with_config(self, cfg: ModelConfig) -> Model:
         """The same weights under a config with the same parameter tree (dtype, softmax variant)."""
         graphdef, abstract = nnx.split(nnx.eval_shape(lambda: VGGT(cfg)))
         if jax.tree.structure(abstract) != jax.tree.structure(self.state):

@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from .config import (AggregatorConfig, CameraHeadConfig, DinoConfig, DPTHeadConfig, MixerConfig,
-                     ModelConfig, preset)
+from .config import AggregatorConfig, CameraHeadConfig, DinoConfig, DPTHeadConfig, MixerConfig, ModelConfig, preset
 
 _DEFAULT_LAYERS = (4, 11, 17, 23)
 

@@ -23,8 +23,6 @@ def resolve_steps(ttt_steps, num_views: int) -> int:
     """1 | 2 | "auto" (= 2 + N//1000, the official heuristic for N views)."""
     if ttt_steps == "auto":
         return 2 + num_views // 1000
-    if isinstance(ttt_steps, str) and ttt_steps.isdigit():
-        ttt_steps = int(ttt_steps)
     if isinstance(ttt_steps, bool) or not isinstance(ttt_steps, int) or ttt_steps < 0:
         raise ValueError(f"ttt_steps must be a non-negative int or 'auto', got {ttt_steps!r}")
     return ttt_steps
@@ -40,7 +38,7 @@ class RunOptions:
     layout: Layout | None = None  # set by the runtime on a mesh; None runs on one device
     internals: bool = False  # also return the kept aggregator layers (tests, localization parity)
 
-    def replace(self, **kw) -> "RunOptions":
+    def replace(self, **kw) -> RunOptions:
         return dataclasses.replace(self, **kw)
 
 

@@ -11,7 +11,7 @@ partitioned by XLA from the sharding constraints.
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp

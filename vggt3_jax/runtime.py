@@ -122,7 +122,7 @@ def prepare(model, mode: str, images, *, view_mask=None, mesh=None, stream_chunk
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     if mode != "predict" and cfg.mixer.kind != "ttt":
-        raise ValueError(f"localization ({mode}) needs a TTT model (mixer 'ttt'); this model's global mixer is "
+        raise ValueError(f"localization needs a TTT model (mixer 'ttt') to {mode}; this model's global mixer is "
                          f"{cfg.mixer.kind!r}")
     if stream_chunk is not None and cfg.mixer.kind != "ttt":
         raise ValueError(f"stream_chunk needs a TTT model: a {cfg.mixer.kind!r} global mixer attends over all "

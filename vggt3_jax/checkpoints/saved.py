@@ -11,12 +11,12 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import tempfile
 
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
+
+from ..atomic import replaced_dir, write_json
 
 MARKER = "vggt3_jax.json"
 FORMAT_VERSION = 1
@@ -29,23 +29,11 @@ def is_saved_model(path: str) -> bool:
 def save_params(path: str, params, config_dict: dict, overwrite: bool = False) -> str:
     """Write `params` (a pytree of arrays) and the config to folder `path` atomically."""
     path = os.path.abspath(os.fspath(path))
-    if os.path.exists(path) and not overwrite:
-        raise FileExistsError(f"{path} already exists (pass overwrite=True to replace it)")
-    parent = os.path.dirname(path)
-    os.makedirs(parent, exist_ok=True)
-    tmp = tempfile.mkdtemp(prefix=".tmp-" + os.path.basename(path) + "-", dir=parent)
-    try:
+    with replaced_dir(path, overwrite) as tmp:
         with ocp.StandardCheckpointer() as ckptr:
             ckptr.save(os.path.join(tmp, "params"), params)
             ckptr.wait_until_finished()
-        with open(os.path.join(tmp, MARKER), "w") as f:
-            json.dump({"format": "vggt3-jax", "version": FORMAT_VERSION, "config": config_dict}, f, indent=1)
-        if os.path.exists(path):
-            shutil.rmtree(path)
-        os.replace(tmp, path)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        write_json(os.path.join(tmp, MARKER), {"format": "vggt3-jax", "version": FORMAT_VERSION, "config": config_dict})
     return path
 
 

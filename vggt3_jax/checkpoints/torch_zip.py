@@ -24,14 +24,36 @@ class _StorageType:
     def __init__(self, name: str):
         self.name = name
         self.dtype = _STORAGE_DTYPES[name]
+        self.itemsize = 2 if self.dtype == "bfloat16" else np.dtype(self.dtype).itemsize
 
 
 class TensorRef:
     """A tensor in the archive: storage key, dtype, offset, shape and strides (in elements)."""
 
-    def __init__(self, archive: "TorchZip", key: str, dtype, offset: int, shape, stride):
+    def __init__(self, archive: TorchZip, key: str, dtype, offset: int, shape, stride):
         self.archive, self.key, self.dtype = archive, key, dtype
         self.offset, self.shape, self.stride = offset, tuple(shape), tuple(stride)
+
+    def validate(self, name: str):
+        """Refuse records that would read outside their storage (or a storage of the wrong size)."""
+        where = f"{self.archive.path}: tensor {name!r}"
+        nums = (self.offset, *self.shape, *self.stride)
+        if not all(isinstance(v, int) and not isinstance(v, bool) for v in nums) or len(self.shape) != len(self.stride):
+            raise ValueError(f"{where}: malformed record (offset {self.offset}, shape {self.shape}, "
+                             f"stride {self.stride})")
+        if min(nums) < 0:
+            raise ValueError(f"{where}: negative offset, shape or stride (offset {self.offset}, shape {self.shape}, "
+                             f"stride {self.stride})")
+        numel, nbytes = self.archive.storage_numel(self.key), self.archive.storage_nbytes(self.key)
+        if nbytes != numel * self.archive.itemsize(self.key):
+            raise ValueError(f"{where}: storage {self.key} holds {nbytes} bytes, not the {numel} elements its record "
+                             "declares")
+        if 0 in self.shape:
+            return
+        last = self.offset + sum((n - 1) * st for n, st in zip(self.shape, self.stride))
+        if last >= numel:
+            raise ValueError(f"{where}: reaches element {last} of a storage of {numel} (offset {self.offset}, "
+                             f"shape {self.shape}, stride {self.stride})")
 
     def numpy(self) -> np.ndarray:
         flat = self.archive.storage(self.key, self.dtype)
@@ -41,6 +63,9 @@ class TensorRef:
 
 
 def _rebuild_tensor(storage, offset, size, stride, *_):
+    if not (isinstance(storage, tuple) and len(storage) == 3 and isinstance(size, (tuple, list))
+            and isinstance(stride, (tuple, list))):
+        raise pickle.UnpicklingError("malformed tensor record")
     archive, key, dtype = storage
     return TensorRef(archive, key, dtype, offset, size, stride)
 
@@ -50,7 +75,7 @@ def _rebuild_parameter(data, *_):
 
 
 class _Unpickler(pickle.Unpickler):
-    def __init__(self, fh, archive: "TorchZip"):
+    def __init__(self, fh, archive: TorchZip):
         super().__init__(fh)
         self.archive = archive
 
@@ -67,9 +92,11 @@ class _Unpickler(pickle.Unpickler):
                                      "with a plain tensor state dict was expected)")
 
     def persistent_load(self, pid):
-        kind, storage_type, key = pid[0], pid[1], pid[2]
-        if kind != "storage":
-            raise pickle.UnpicklingError(f"{self.archive.path}: unsupported persistent id {kind!r}")
+        if not (isinstance(pid, tuple) and len(pid) == 5 and pid[0] == "storage"
+                and isinstance(pid[1], _StorageType) and isinstance(pid[4], int) and pid[4] >= 0):
+            raise pickle.UnpicklingError(f"{self.archive.path}: unsupported persistent id {pid!r}")
+        _, storage_type, key, _, numel = pid
+        self.archive.declare(str(key), numel, storage_type.itemsize)
         return (self.archive, str(key), storage_type.dtype)
 
 
@@ -86,6 +113,23 @@ class TorchZip:
         if order != "little":
             raise ValueError(f"{path}: big-endian checkpoints are not supported")
         self._cache: dict[str, np.ndarray] = {}
+        self._declared: dict[str, tuple[int, int]] = {}  # key -> (numel, itemsize) from the records
+
+    def declare(self, key: str, numel: int, itemsize: int):
+        if self._declared.setdefault(key, (numel, itemsize)) != (numel, itemsize):
+            raise ValueError(f"{self.path}: storage {key} is declared with two different sizes")
+
+    def storage_numel(self, key: str) -> int:
+        return self._declared[key][0]
+
+    def itemsize(self, key: str) -> int:
+        return self._declared[key][1]
+
+    def storage_nbytes(self, key: str) -> int:
+        try:
+            return self.zip.getinfo(f"{self.prefix}data/{key}").file_size
+        except KeyError:
+            raise ValueError(f"{self.path}: storage {key} is missing from the archive") from None
 
     def storage(self, key: str, dtype) -> np.ndarray:
         if key not in self._cache:
@@ -99,8 +143,10 @@ class TorchZip:
 
     def load(self) -> dict:
         with self.zip.open(self.prefix + "data.pkl") as fh:
-            obj = _Unpickler(fh, self).load()
-        return obj
+            try:
+                return _Unpickler(fh, self).load()
+            except (pickle.UnpicklingError, EOFError, TypeError, AttributeError, IndexError) as e:
+                raise ValueError(f"{self.path}: not a readable PyTorch state dict ({e})") from None
 
 
 def is_torch_zip(path: str) -> bool:
@@ -115,4 +161,6 @@ def read_torch_zip(path: str) -> dict:
             obj = obj[wrapper]
     if not isinstance(obj, dict) or not all(isinstance(v, TensorRef) for v in obj.values()):
         raise ValueError(f"{path}: expected a dict of tensors (a state dict)")
+    for name, ref in obj.items():
+        ref.validate(name)
     return dict(obj)

@@ -23,6 +23,7 @@ import os
 import cv2
 import numpy as np
 
+from ..atomic import staged_dir, write_json
 from .images import InputError, read_image
 
 FORMAT, VERSION = "vggt3-scene", 1
@@ -41,10 +42,13 @@ class SceneData:
     @property
     def valid(self) -> np.ndarray:
         """Pixels with ground-truth depth (and inside the mask)."""
-        v = np.isfinite(self.depth) & (self.depth > 0) if self.depth is not None else np.ones(self.images.shape[:3], bool)
+        if self.depth is None:
+            v = np.ones(self.images.shape[:3], bool)
+        else:
+            v = np.isfinite(self.depth) & (self.depth > 0)
         return v & self.masks if self.masks is not None else v
 
-    def subset(self, idx) -> "SceneData":
+    def subset(self, idx) -> SceneData:
         idx = list(idx)
         pick = lambda a: None if a is None else a[idx]  # noqa: E731
         return SceneData([self.names[i] for i in idx], self.images[idx], pick(self.depth), self.K[idx],
@@ -115,9 +119,7 @@ def load_scene(folder: str) -> SceneData:
 
 def write_scene(folder: str, scene: SceneData) -> str:
     """Write `scene` in the format (images as PNG, depth as float32 .npy); atomic per scene folder."""
-    from ..export import staged_output
-
-    with staged_output(folder) as tmp:
+    with staged_dir(folder) as tmp:
         os.makedirs(os.path.join(tmp, "images"))
         views = []
         for i, name in enumerate(scene.names):
@@ -135,7 +137,6 @@ def write_scene(folder: str, scene: SceneData) -> str:
                 cv2.imwrite(os.path.join(tmp, "masks", f"{stem}.png"), scene.masks[i].astype(np.uint8) * 255)
                 v["mask"] = f"masks/{stem}.png"
             views.append(v)
-        with open(os.path.join(tmp, "scene.json"), "w") as f:
-            json.dump({"format": FORMAT, "version": VERSION, "depth_unit": scene.depth_unit, "views": views}, f,
-                      indent=1)
+        write_json(os.path.join(tmp, "scene.json"),
+                   {"format": FORMAT, "version": VERSION, "depth_unit": scene.depth_unit, "views": views})
     return folder

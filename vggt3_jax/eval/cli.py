@@ -8,12 +8,14 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
 
 import numpy as np
+
+from ..atomic import write_json
+from ..cli_common import add_run_args, parse_mesh, parse_steps, run_command, with_mixer
 
 
 def _flat(d: dict, prefix: str = "") -> dict:
@@ -46,32 +48,26 @@ def overall(results: dict) -> dict:
 def cmd_run(args) -> int:
     import vggt3_jax
     from vggt3_jax import export
-    from vggt3_jax.cli import _mesh, _steps
     from vggt3_jax.data.scenes import load_scene
 
     from .protocols import evaluate
 
     export.check_writable(args.output)
     model = vggt3_jax.load_model(args.checkpoint, config=args.config, progress=True)
-    if args.mixer and args.mixer != model.config.mixer.kind:
-        import dataclasses
-
-        model = model.with_config(model.config.replace(mixer=dataclasses.replace(model.config.mixer,
-                                                                                 kind=args.mixer)))
+    model = with_mixer(model, args.mixer, args.checkpoint)
     results = {}
     for folder in args.scenes:
         t = time.time()
         name = os.path.basename(os.path.normpath(folder))
-        results[name] = evaluate(model, load_scene(folder), num_views=args.views, ttt_steps=_steps(args.ttt_steps),
-                                 mesh=_mesh(args.mesh), stream_chunk=args.stream_chunk)
+        results[name] = evaluate(model, load_scene(folder), num_views=args.views, ttt_steps=parse_steps(args.ttt_steps),
+                                 mesh=parse_mesh(args.mesh), stream_chunk=args.stream_chunk)
         print(f"{name}: " + ", ".join(f"{k}={v:.4g}" for k, v in _flat(results[name]).items()
                                      if k.split(".")[-1] in ("ate", "mAA30", "abs_rel", "chamfer"))
               + f" ({time.time() - t:.1f} s)")
     summary = {"checkpoint": args.checkpoint, "model": model.config.name, "mixer": model.config.mixer.kind,
                "views": args.views, "scenes": results, "mean": overall(results)}
     with export.staged_output(args.output) as tmp:
-        with open(os.path.join(tmp, "results.json"), "w") as f:
-            json.dump(summary, f, indent=1)
+        write_json(os.path.join(tmp, "results.json"), summary)
         for name, r in results.items():
             with open(os.path.join(tmp, f"{name}.md"), "w") as f:
                 f.write(markdown({name: r}))
@@ -113,13 +109,8 @@ def build_parser():
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="score a model on scenes in the vggt3 scene format")
     r.add_argument("scenes", nargs="+")
-    r.add_argument("--checkpoint", required=True)
-    r.add_argument("--config")
-    r.add_argument("--mixer", choices=["softmax", "softmax_entropy", "ttt"])
+    add_run_args(r, checkpoint_help="the model to score (as infer.py takes it)", checkpoint_required=True)
     r.add_argument("--views", type=int, default=None, help="use the first N views of each scene")
-    r.add_argument("--ttt-steps", default="2")
-    r.add_argument("--mesh")
-    r.add_argument("--stream-chunk", type=int)
     r.add_argument("--output", default="eval_results")
     c = sub.add_parser("convert", help="public layouts -> the scene format")
     c.add_argument("layout", choices=["colmap", "tum", "dtu"])
@@ -140,15 +131,5 @@ def build_parser():
 
 
 def main(argv=None) -> int:
-    from vggt3_jax.checkpoints.convert import CheckpointMismatchError
-    from vggt3_jax.cli import UsageError
-    from vggt3_jax.data.images import InputError
-
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
-    try:
-        return {"run": cmd_run, "convert": cmd_convert, "synthetic": cmd_synthetic}[args.command](args)
-    except (InputError, UsageError, CheckpointMismatchError, FileNotFoundError, ValueError) as e:
-        if os.environ.get("VGGT3_DEBUG"):
-            raise
-        print("error: " + "; ".join(line.strip() for line in str(e).splitlines()), file=sys.stderr)
-        return 2
+    return run_command({"run": cmd_run, "convert": cmd_convert, "synthetic": cmd_synthetic}[args.command], args)

@@ -10,11 +10,11 @@ from flax import nnx
 from .. import parallel
 from ..config import ModelConfig
 from ..ops.rope import patch_positions
+from ..options import MixArgs, RunOptions
 from .blocks import Attention, Block
 from .dino import DinoVisionTransformer
 from .layers import Precision
 from .mixers import make_global_mixer
-from ..options import MixArgs, RunOptions
 
 # ImageNet statistics; float32 values as the official (non-persistent) buffers hold them
 _RESNET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)

@@ -8,8 +8,8 @@ import jax.numpy as jnp
 from flax import nnx
 
 from ..ops.attention import entropy_scale, sdpa
-from ..options import MixArgs
 from ..ops.rope import rope_2d
+from ..options import MixArgs
 from .layers import LayerScale, Mlp, Precision, layer_norm, linear
 
 

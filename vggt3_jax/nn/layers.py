@@ -39,11 +39,11 @@ class Precision:
     param_dtype: object = jnp.float32
 
     @property
-    def heads(self) -> "Precision":  # the heads always run in full precision, as the official code
+    def heads(self) -> Precision:  # the heads always run in full precision, as the official code
         return Precision(None, self.param_dtype)
 
     @classmethod
-    def from_name(cls, name: str) -> "Precision":
+    def from_name(cls, name: str) -> Precision:
         if name == "float64":
             return cls(None, jnp.float64)
         if name == "bfloat16":

@@ -6,11 +6,11 @@ from flax import nnx
 
 from .. import parallel
 from ..config import ModelConfig
+from ..options import RunOptions
 from .aggregator import Aggregator
 from .camera_head import CameraHead
 from .dpt import DPTHead
 from .layers import KeyStream, Precision
-from ..options import RunOptions
 
 
 class VGGT(nnx.Module):

@@ -15,7 +15,8 @@ Layouts: tokens [b, n, h, d]; per-token rates [b, n, h]; fast weights [b, h, d, 
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp

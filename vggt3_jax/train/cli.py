@@ -14,6 +14,8 @@ import argparse
 import os
 import sys
 
+from ..cli_common import run_command
+
 
 def scene_folders(root: str) -> list[str]:
     from ..data.images import InputError
@@ -22,7 +24,8 @@ def scene_folders(root: str) -> list[str]:
         return [root]
     if not os.path.isdir(root):
         raise InputError(f"{root}: no such folder; expected a scene folder or a folder of scene folders")
-    found = sorted(os.path.join(root, d) for d in os.listdir(root) if os.path.isfile(os.path.join(root, d, "scene.json")))
+    found = sorted(os.path.join(root, d) for d in os.listdir(root)
+                   if os.path.isfile(os.path.join(root, d, "scene.json")))
     if not found:
         raise InputError(f"{root}: no scenes (folders with scene.json) inside; `python eval.py synthetic` makes some")
     return found
@@ -90,41 +93,41 @@ def build_parser():
     p.add_argument("--keep", type=int, default=3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--distributed", action="store_true",
-                   help="multi-host: call jax.distributed.initialize() first (TPU pods, SLURM, or JAX_COORDINATOR_* env)")
+                   help="multi-host: call jax.distributed.initialize() first (TPU pods, SLURM, "
+                        "or JAX_COORDINATOR_* env)")
     p.add_argument("--export", help="write the final model here as a saved model")
     return p
 
 
 def main(argv=None) -> int:
-    from ..data.images import InputError
-    from .loop import NonFiniteLoss, Trainer, init_model
-    from .step import TrainConfig
+    from .loop import NonFiniteLoss
 
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
     if args.distributed:
         import jax
 
         jax.distributed.initialize()
-    try:
-        folders = scene_folders(args.data)
-        trainable = args.trainable or ("all" if args.init == "scratch" else "ttt")
-        cfg = TrainConfig(steps=args.steps, lr=args.lr, warmup=args.warmup, trainable=trainable,
-                          remat=None if args.remat in ("none", "") else args.remat)
-        model = init_model(args.init, args.config, args.seed, args.mixer).astype(args.dtype)
-        mesh = build_mesh(args.mesh)
-        data = make_batches(args, folders, model.config, mesh)
-        trainer = Trainer(model, data, args.workdir, cfg, save_every=args.save_every, keep=args.keep, mesh=mesh)
-        if trainer.restore():
-            print(f"resuming from step {trainer.step}")
-        history = trainer.run(args.steps)
-        if args.export:
-            print(f"saved model -> {trainer.export(args.export)}")
-        trainer.close()
-    except (InputError, NonFiniteLoss, ValueError, FileNotFoundError) as e:
-        if os.environ.get("VGGT3_DEBUG"):
-            raise
-        print("error: " + "; ".join(line.strip() for line in str(e).splitlines()), file=sys.stderr)
-        return 2
+    return run_command(_train, args, extra_errors=(NonFiniteLoss,))
+
+
+def _train(args) -> int:
+    from .loop import Trainer, init_model
+    from .step import TrainConfig
+
+    folders = scene_folders(args.data)
+    trainable = args.trainable or ("all" if args.init == "scratch" else "ttt")
+    cfg = TrainConfig(steps=args.steps, lr=args.lr, warmup=args.warmup, trainable=trainable,
+                      remat=None if args.remat in ("none", "") else args.remat)
+    model = init_model(args.init, args.config, args.seed, args.mixer).astype(args.dtype)
+    mesh = build_mesh(args.mesh)
+    data = make_batches(args, folders, model.config, mesh)
+    trainer = Trainer(model, data, args.workdir, cfg, save_every=args.save_every, keep=args.keep, mesh=mesh)
+    if trainer.restore():
+        print(f"resuming from step {trainer.step}")
+    history = trainer.run(args.steps)
+    if args.export:
+        print(f"saved model -> {trainer.export(args.export)}")
+    trainer.close()
     if history:
         print(f"step {history[-1]['step']}: loss {history[-1]['total']:.4f}")
     return 0

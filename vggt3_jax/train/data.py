@@ -14,6 +14,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
+from ..atomic import atomic_file
 from ..data.scenes import SceneData, load_scene
 from ..eval.protocols import unproject
 from .augment import check_shape_args, crop_box, crop_resize, sample_shape
@@ -50,9 +51,8 @@ def load_covis(folder: str, scene: SceneData) -> np.ndarray:
         if c.shape == (len(scene.names),) * 2:
             return c
     c = covisibility(scene)
-    tmp = path + ".tmp.npy"
-    np.save(tmp, c)
-    os.replace(tmp, path)
+    with atomic_file(path, "wb") as f:
+        np.save(f, c)
     return c
 
 

@@ -11,11 +11,11 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 from flax import nnx
-
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from .. import parallel, runtime
+from ..atomic import atomic_file
 from ..checkpoints.load import load_model
 from ..model import Model, build_model
 from .data import Batches, prefetch
@@ -91,9 +91,8 @@ class Trainer:
         if os.path.isfile(self.metrics_path):  # drop log lines of steps after the checkpoint (a killed run)
             with open(self.metrics_path) as f:
                 lines = [ln for ln in f if ln.strip() and json.loads(ln)["step"] <= self.step]
-            with open(self.metrics_path + ".tmp", "w") as f:
+            with atomic_file(self.metrics_path) as f:
                 f.writelines(lines)
-            os.replace(self.metrics_path + ".tmp", self.metrics_path)
         return True
 
     def save(self, force: bool = False):

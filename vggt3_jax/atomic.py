@@ -1,0 +1,73 @@
+"""Atomic writes, the one helper every writer uses: a file or folder is complete or absent, never half.
+
+Each writes to a temporary name in the destination's own folder (same file system, so the final
+`os.replace` is atomic) and removes the temporary on any failure, Ctrl-C included.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import tempfile
+
+
+@contextlib.contextmanager
+def atomic_file(path: str, mode: str = "w"):
+    """Yield an open file; on success it replaces `path` in one rename."""
+    path = os.path.abspath(os.fspath(path))
+    folder = os.path.dirname(path)
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp", dir=folder)
+    try:
+        with os.fdopen(fd, mode) as f:
+            yield f
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def write_json(path: str, obj, indent: int = 1):
+    """JSON that every parser reads: NaN/Inf are refused (a ValueError) instead of written as bare tokens."""
+    with atomic_file(path) as f:
+        json.dump(obj, f, indent=indent, allow_nan=False)
+
+
+@contextlib.contextmanager
+def staged_dir(out_dir: str):
+    """Yield a temporary folder next to `out_dir`; on success move its files into `out_dir` (merged)."""
+    out_dir = os.path.abspath(out_dir)
+    parent = os.path.dirname(out_dir)
+    os.makedirs(parent, exist_ok=True)
+    tmp = tempfile.mkdtemp(prefix=f".{os.path.basename(out_dir)}.partial-", dir=parent)
+    try:
+        yield tmp
+        os.makedirs(out_dir, exist_ok=True)
+        for root, _, files in os.walk(tmp):
+            rel = os.path.relpath(root, tmp)
+            os.makedirs(os.path.join(out_dir, rel), exist_ok=True)
+            for f in files:
+                os.replace(os.path.join(root, f), os.path.join(out_dir, rel, f))
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def replaced_dir(path: str, overwrite: bool = False):
+    """Yield a temporary folder that becomes `path` on success (an existing one is replaced if overwrite)."""
+    path = os.path.abspath(os.fspath(path))
+    if os.path.exists(path) and not overwrite:
+        raise FileExistsError(f"{path} already exists (pass overwrite=True to replace it)")
+    parent = os.path.dirname(path)
+    os.makedirs(parent, exist_ok=True)
+    tmp = tempfile.mkdtemp(prefix=f".tmp-{os.path.basename(path)}-", dir=parent)
+    try:
+        yield tmp
+        if os.path.exists(path):
+            shutil.rmtree(path)
+        os.replace(tmp, path)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)

@@ -1,0 +1,84 @@
+"""What the three command lines (infer.py, eval.py, train.py) share: run options and error handling.
+
+A user error (a bad path, image, checkpoint, argument or scene) ends with one line on stderr naming the
+culprit and what was expected and exit code 2; Ctrl-C ends with one line and exit code 130. Outputs
+are staged (vggt3_jax.atomic), so neither leaves partial files. VGGT3_DEBUG=1 shows the traceback.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import warnings
+
+from .options import INFER_TTT_STEPS, TTT_STEP_CHOICES
+
+
+class UsageError(ValueError):
+    """A command-line argument that cannot work (reported in one line)."""
+
+
+def add_run_args(p, *, checkpoint_help: str, checkpoint_required: bool = False):
+    """The model and execution options every command that runs the network takes."""
+    from .config import MIXERS
+
+    p.add_argument("--checkpoint", help=checkpoint_help, required=checkpoint_required)
+    p.add_argument("--config", help="preset name or JSON file (as load_model takes it)")
+    p.add_argument("--mixer", choices=MIXERS, help="global mixer (softmax_entropy: VGGT with entropy-scaled "
+                                                   "attention; the checkpoint must fit it)")
+    p.add_argument("--ttt-steps", default=str(INFER_TTT_STEPS), choices=TTT_STEP_CHOICES,
+                   help=f"TTT inner steps (default {INFER_TTT_STEPS}, the official inference setting)")
+    p.add_argument("--mesh", help="shard views over devices: V (views) or DxV (data×views), e.g. 8 or 1x8")
+    p.add_argument("--stream-chunk", type=int, help="stream views through the device(s) this many at a time")
+
+
+def parse_mesh(spec: str | None):
+    if not spec:
+        return None
+    from .parallel import mesh_from_spec
+
+    return mesh_from_spec(spec)  # a bad spec: a ValueError naming --mesh, reported as one line
+
+
+def parse_steps(text: str):
+    return text if text == "auto" else int(text)
+
+
+def with_mixer(model, mixer: str | None, source: str):
+    """The model under another softmax variant (they share every tensor); a TTT/softmax mismatch is an error."""
+    if not mixer or mixer == model.config.mixer.kind:
+        return model
+    kind = "vggt3" if model.config.mixer.kind == "ttt" else "vggt"
+    if (mixer == "ttt") != (kind == "vggt3"):
+        raise UsageError(f"--mixer {mixer} does not fit the {kind} checkpoint {source}")
+    import dataclasses
+
+    return model.with_config(model.config.replace(mixer=dataclasses.replace(model.config.mixer, kind=mixer)))
+
+
+def user_errors() -> tuple:
+    from .checkpoints.convert import CheckpointMismatchError
+    from .data.images import InputError
+
+    return (InputError, UsageError, CheckpointMismatchError, FileNotFoundError, FileExistsError, ImportError,
+            ValueError)
+
+
+def run_command(fn, args, extra_errors: tuple = ()) -> int:
+    """fn(args) -> exit code, with the shared one-line error reporting."""
+    fmt = warnings.formatwarning
+    warnings.formatwarning = lambda msg, *a, **k: f"warning: {msg}\n"  # one line, no source excerpt
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", category=DeprecationWarning)
+            return fn(args)
+    except KeyboardInterrupt:
+        print("interrupted: nothing was written", file=sys.stderr)
+        return 130
+    except (*user_errors(), *extra_errors) as e:
+        if os.environ.get("VGGT3_DEBUG"):
+            raise
+        print("error: " + "; ".join(line.strip() for line in str(e).splitlines() if line.strip()), file=sys.stderr)
+        return 2
+    finally:
+        warnings.formatwarning = fmt
