@@ -20,9 +20,9 @@ import jax.numpy as jnp
 import numpy as np
 
 import vggt3_jax
+from vggt3_jax import runtime
 from vggt3_jax.config import MixerConfig
 from vggt3_jax.linearization import ttt_config
-from vggt3_jax.model import _forward
 
 
 def _time(fn, *args, repeat: int):
@@ -54,11 +54,10 @@ def with_mixer(cfg, kind: str):
 
 def measure(cfg, views: int, h: int, w: int, dtype: str, ttt_steps: int, repeat: int) -> dict:
     model = vggt3_jax.build_model(cfg, dtype=dtype)
-    images = jnp.asarray(np.random.default_rng(0).uniform(size=(1, views, 3, h, w)), jnp.float32)
-    with jax.default_matmul_precision(model.precision):
-        compiled = _forward.lower(model.graphdef, model.state, images, 8, ttt_steps).compile()
-        flops = float((compiled.cost_analysis() or {}).get("flops", float("nan")))
-        t = _time(lambda s, x: _forward(model.graphdef, s, x, 8, ttt_steps), model.state, images, repeat=repeat)
+    images = jax.device_put(np.random.default_rng(0).uniform(size=(1, views, 3, h, w)).astype(np.float32))
+    compiled = runtime.lower(model, "predict", images, ttt_steps=ttt_steps).compile()
+    flops = float((compiled.cost_analysis() or {}).get("flops", float("nan")))
+    t = _time(lambda x: model(x, ttt_steps=ttt_steps)["depth"], images, repeat=repeat)
     tokens = views * (1 + cfg.aggregator.num_register_tokens + (h // 14) * (w // 14))
     return dict(mixer=cfg.mixer.kind, params=model.num_params(), time=t, tokens=tokens, flops=flops)
 

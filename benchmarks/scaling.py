@@ -17,13 +17,12 @@ import os
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 import vggt3_jax
+from vggt3_jax import runtime
 from vggt3_jax.config import MixerConfig
-from vggt3_jax.model import _forward
-from vggt3_jax.streaming import _bytes, device_bytes
+from vggt3_jax.streaming import compiled_bytes
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -52,16 +51,17 @@ def _ttt_cfg(base):
 
 
 def measure(mode: str, model, n: int, hw, args) -> dict:
-    images = jnp.asarray(np.random.default_rng(n).uniform(size=(1, n, 3, *hw)), jnp.float32)
+    images = np.random.default_rng(n).uniform(size=(1, n, 3, *hw)).astype(np.float32)
     if mode == "ttt_stream":
-        chunk = min(args.chunk, n)
+        chunk, stats = min(args.chunk, n), {}
+        # the largest compiled memory analysis over every step the streamed run really executed
+        runtime.run(model, "predict", images, ttt_steps=args.ttt_steps, stream_chunk=chunk, stats=stats)
+        mem = stats["peak_device_bytes"]
         t = _median_time(lambda: model(images, ttt_steps=args.ttt_steps, stream_chunk=chunk)["depth"], args.repeat)
-        mem = device_bytes(model, images.shape, chunk=chunk)
     else:
-        with jax.default_matmul_precision(model.precision):
-            compiled = _forward.lower(model.graphdef, model.state, images, 8, args.ttt_steps).compile()
-            mem = _bytes(compiled)
-            t = _median_time(lambda: compiled(model.state, images), args.repeat)
+        mem = compiled_bytes(runtime.lower(model, "predict", images, ttt_steps=args.ttt_steps).compile())
+        x = jax.device_put(images)
+        t = _median_time(lambda: model(x, ttt_steps=args.ttt_steps)["depth"], args.repeat)
     return dict(mode=mode, views=n, seconds=t, peak_bytes=mem)
 
 

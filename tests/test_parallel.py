@@ -1,4 +1,7 @@
-"""View-sharded inference on 8 fake CPU devices, exact padding, streaming: all equal the plain forward."""
+"""View-sharded inference on 8 fake CPU devices, exact padding, streaming: all equal the plain forward.
+
+In float64, so the bound (1e-10 of each array's scale) is tight and no float32 summation-order noise
+can decide a result; the larger grid is `slow`, one case of each kind stays in the fast tier."""
 
 import jax
 import numpy as np
@@ -9,17 +12,24 @@ import vggt3_jax
 from vggt3_jax.parallel import make_mesh
 
 KEYS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
-TOL = 1e-5  # relative, the issue's bound; measured ≤ 1.2e-6
+TOL = 1e-10  # of max|ref|, in float64
 
 
 @pytest.fixture(scope="module")
 def model(tmp_path_factory):
-    return vggt3_jax.load_model(assemble_weights("vggt3_tiny", str(tmp_path_factory.mktemp("p") / "w.safetensors")),
-                                progress=False)
+    path = assemble_weights("vggt3_tiny", str(tmp_path_factory.mktemp("p") / "w.safetensors"))
+    with jax.enable_x64(True):
+        return vggt3_jax.load_model(path, dtype="float64", progress=False)
+
+
+@pytest.fixture(autouse=True)
+def _x64():
+    with jax.enable_x64(True):
+        yield
 
 
 def _images(n, b=1, seed=0):
-    return np.random.default_rng(seed).uniform(size=(b, n, 3, 28, 42)).astype(np.float32)
+    return np.random.default_rng(seed).uniform(size=(b, n, 3, 28, 42))
 
 
 _REF = {}
@@ -41,9 +51,12 @@ def test_eight_devices():
     assert jax.device_count() == 8
 
 
-@pytest.mark.parametrize("steps", [1, 2])
-@pytest.mark.parametrize("n", [8, 13, 24])
-@pytest.mark.parametrize("mesh_shape", [(1, 8), (2, 4), (1, 2)], ids=["8", "2x4", "2"])
+_FAST = {((1, 8), 13, 2), ((2, 4), 8, 1)}
+GRID = [pytest.param(m, n, st, marks=() if (m, n, st) in _FAST else pytest.mark.slow, id=f"{m[0]}x{m[1]}-n{n}-s{st}")
+        for m in [(1, 8), (2, 4), (1, 2)] for n in [8, 13, 24] for st in [1, 2]]
+
+
+@pytest.mark.parametrize("mesh_shape,n,steps", GRID)
 def test_sharded_equals_single_device(model, mesh_shape, n, steps):
     data, views = mesh_shape
     mesh = make_mesh(views=views, data=data)
@@ -59,7 +72,7 @@ def test_uneven_views_are_padded_with_masked_views(model):
     _assert_same(out, _reference(model, 13, 2))
 
 
-@pytest.mark.parametrize("chunk", [1, 3, 5])
+@pytest.mark.parametrize("chunk", [3, pytest.param(1, marks=pytest.mark.slow), pytest.param(5, marks=pytest.mark.slow)])
 def test_streaming_equals_in_memory(model, chunk):
     _assert_same(model(_images(13, b=2), ttt_steps=2, stream_chunk=chunk), _reference(model, 13, 2))
 
@@ -69,14 +82,16 @@ def test_streaming_on_a_mesh(model):
     _assert_same(out, _reference(model, 13, 2))
 
 
-def test_softmax_runs_sharded_but_cannot_stream(vggt_tiny_model):
+def test_softmax_runs_sharded_but_cannot_stream(vggt_tiny_weights):
+    with jax.enable_x64(True):
+        softmax = vggt3_jax.load_model(vggt_tiny_weights, config="tiny", dtype="float64", progress=False)
     images = _images(13)
-    ref = vggt_tiny_model(images)
-    out = vggt_tiny_model(images, mesh=make_mesh(views=8))
+    ref = softmax(images)
+    out = softmax(images, mesh=make_mesh(views=8))
     for k in KEYS:
         assert rel_err(out[k], ref[k]) <= TOL, k
     with pytest.raises(ValueError, match="cannot stream"):
-        vggt_tiny_model(images, stream_chunk=4)
+        softmax(images, stream_chunk=4)
 
 
 def test_localization_on_a_sharded_scene(model):

@@ -3,6 +3,7 @@ after a real kill), and a sharded step equals a single-device step."""
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -119,13 +120,15 @@ def _losses(path):
     return {x["step"]: x["total"] for x in map(json.loads, open(path).read().splitlines())}
 
 
+@pytest.mark.slow
 def test_killed_run_resumes_on_the_same_loss_curve(scenes, tmp_path):
-    ref = _trainer(scenes, tmp_path / "ref", steps=6, save_every=1)
-    ref.run(6, progress=False)
+    steps = 10
+    ref = _trainer(scenes, tmp_path / "ref", steps=steps, save_every=1)
+    ref.run(steps, progress=False)
     ref.close()
     data_root = os.path.dirname(scenes[0])
     cmd = [sys.executable, os.path.join(ROOT, "train.py"), "--config", "tiny", "--data", data_root,
-           "--workdir", str(tmp_path / "run"), "--steps", "6", "--views", "4", "--batch", "2", "--lr", "2e-3",
+           "--workdir", str(tmp_path / "run"), "--steps", str(steps), "--views", "4", "--batch", "2", "--lr", "2e-3",
            "--warmup", "1", "--trainable", "ttt", "--remat", "none", "--save-every", "1",
            "--mesh", "none", "--long-side", "0"]  # the reference's data and device
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -138,14 +141,24 @@ def test_killed_run_resumes_on_the_same_loss_curve(scenes, tmp_path):
     while time.time() < deadline and proc.poll() is None and not saved_3():
         time.sleep(0.2)
     assert saved_3(), "the first run wrote no checkpoint past step 3 in time"
+    assert proc.poll() is None, "the first run finished before it could be killed: nothing would be resumed"
     proc.send_signal(signal.SIGKILL)  # killed mid-run, wherever it is
     proc.wait()
+    done = _losses(tmp_path / "run" / "metrics.jsonl")
+    assert max(done) < steps, "the killed run had already logged every step"
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
-    assert "resuming from step" in r.stdout
+    resumed = int(re.search(r"resuming from step (\d+)", r.stdout).group(1))
+    assert 3 <= resumed < steps, resumed  # really mid-run
     got, want = _losses(tmp_path / "run" / "metrics.jsonl"), _losses(tmp_path / "ref" / "metrics.jsonl")
-    assert sorted(got) == list(range(1, 7))
-    np.testing.assert_allclose([got[k] for k in range(1, 7)], [want[k] for k in range(1, 7)], rtol=1e-5)
+    assert sorted(got) == list(range(1, steps + 1))
+    np.testing.assert_allclose([got[k] for k in sorted(got)], [want[k] for k in sorted(want)], rtol=1e-5)
+    # and the parameters it ends with are the uninterrupted run's
+    final = _trainer(scenes, tmp_path / "run", steps=steps, save_every=1)
+    assert final.restore() and final.step == steps
+    for a, b in zip(jax.tree.leaves(ref.train), jax.tree.leaves(final.train)):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-5, atol=1e-7)
+    final.close()
 
 
 def test_sharded_step_equals_single_device(scenes, tmp_path):

@@ -27,8 +27,8 @@ def _add_model_args(p):
     p.add_argument("--mode", choices=["crop", "pad"], default="crop", help="official preprocessing mode")
     p.add_argument("--fps", type=float, default=1.0, help="frames per second sampled from videos")
     p.add_argument("--size", type=int, default=None, help="model-input width (crop) or long side (pad), a "
-                                                         "multiple of 14 (default 518, the official size; "
-                                                         "the demo model's own size for the demo model)")
+                                                         "multiple of 14 (default: the model's own image "
+                                                         "size, 518 for the official models)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -76,8 +76,8 @@ def load(args):
             raise UsageError("no bundled demo model in this installation; pass --checkpoint (a VGGT or "
                              "VGG-T³ weights file, Hugging Face folder or saved model; see the README)")
     model = vggt3_jax.load_model(ckpt, config=args.config, dtype=args.dtype, progress=True)
-    if args.size is None:  # the demo model runs at the size it was trained at; real models at 518
-        args.size = model.config.dino.img_size if args.checkpoint is None else 518
+    if args.size is None:  # every model runs at its own image size by default (518 for the official ones)
+        args.size = model.config.dino.img_size
     kind = "vggt3" if model.config.mixer.kind == "ttt" else "vggt"
     if args.model != "auto" and args.model != kind:
         raise UsageError(f"{ckpt}: this is a {kind} checkpoint; --model {args.model} expected a {args.model} one")
@@ -119,6 +119,7 @@ def cmd_localize(args) -> int:
     import vggt3_jax
     from vggt3_jax import export
     from vggt3_jax.data import load_images
+    from vggt3_jax.reconstruction import check_finite
 
     path = os.path.join(args.scene, "scene.npz") if os.path.isdir(args.scene) else args.scene
     scene = vggt3_jax.Scene.load(path)
@@ -132,6 +133,7 @@ def cmd_localize(args) -> int:
                          f"mapped at {scene.image_size[0]}×{scene.image_size[1]}; use images of the same aspect "
                          "ratio and --mode")
     preds = vggt3_jax.with_geometry(dict(model.query(scene, images)))
+    check_finite({k: v for k, v in preds.items() if k != "pose_enc_list"})
     c2w = np.asarray(vggt3_jax.closed_form_inverse_se3(preds["extrinsic"]))[0]
     out_dir = args.output or os.path.dirname(os.path.abspath(path))
     export.check_writable(out_dir)

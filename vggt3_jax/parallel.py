@@ -91,13 +91,15 @@ def round_up(n: int, k: int) -> int:
 def pad_views(images, view_mask, total: int):
     """Append masked (all-zero) views up to `total`; the reference view stays view 0 (numpy stays numpy)."""
     b, s = images.shape[:2]
-    mask = np.ones((b, s), np.float32) if view_mask is None else view_mask
+    mask = np.ones((b, s), np.float32) if view_mask is None else np.asarray(jax.device_get(view_mask), np.float32)
     if total == s:
         return images, mask
-    xp = jnp if isinstance(images, jax.Array) or isinstance(mask, jax.Array) else np
-    pad = total - s
-    images = xp.concatenate([images, xp.zeros((b, pad, *images.shape[2:]), images.dtype)], axis=1)
-    return images, xp.concatenate([mask, xp.zeros((b, pad), np.float32)], axis=1)
+    pad = np.zeros((b, total - s, *images.shape[2:]), images.dtype)
+    if isinstance(images, jax.Array):  # stays on the device; the zeros go up explicitly
+        images = jnp.concatenate([images, jax.device_put(pad, images.sharding)], axis=1)
+    else:
+        images = np.concatenate([images, pad], axis=1)
+    return images, np.concatenate([mask, np.zeros((b, total - s), np.float32)], axis=1)
 
 
 def drop_padding(preds: dict, s: int) -> dict:
@@ -107,6 +109,8 @@ def drop_padding(preds: dict, s: int) -> dict:
 
 def global_array(x, sharding: NamedSharding) -> jax.Array:
     """A global array from a host array every process holds in full (multi-host safe)."""
+    if jax.process_count() == 1:  # one explicit transfer (allowed under transfer_guard("disallow"))
+        return jax.device_put(x, sharding)
     x = np.asarray(x)
     return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
 
@@ -114,7 +118,7 @@ def global_array(x, sharding: NamedSharding) -> jax.Array:
 def replicate(tree, mesh: Mesh):
     """Every leaf of `tree` fully replicated on `mesh` (multi-host safe)."""
     sharding = NamedSharding(mesh, P())
-    return jax.tree.map(lambda a: global_array(np.asarray(a), sharding), tree)
+    return jax.tree.map(lambda a: global_array(a if jax.process_count() == 1 else np.asarray(a), sharding), tree)
 
 
 def gather(tree):
@@ -125,7 +129,7 @@ def gather(tree):
 
     def one(a):  # process-local arrays (and host ones) are already whole
         if not isinstance(a, jax.Array) or a.is_fully_addressable:
-            return np.asarray(a)
+            return np.asarray(jax.device_get(a))
         return np.asarray(multihost_utils.process_allgather(a, tiled=True))
 
     return jax.tree.map(one, tree)

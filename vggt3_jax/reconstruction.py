@@ -10,6 +10,7 @@ import numpy as np
 from . import export
 from .data.images import Frame
 from .data.preprocess import intrinsics_to_original, load_images
+from .options import INFER_TTT_STEPS
 
 NPZ_KEYS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf", "images", "extrinsic",
             "intrinsic", "world_points_from_depth")
@@ -133,15 +134,17 @@ def _as_frames(images: np.ndarray) -> list:
     return [Frame(f"view_{i:04d}.png", "<array>", (h, w), (0.0, 0.0), (1.0, 1.0)) for i in range(s)]
 
 
-def reconstruct(model, images, *, mode: str = "crop", ttt_steps=2, mesh=None, stream_chunk=None,
-                fps: float = 1.0, size: int = 518, progress: bool = False) -> Reconstruction:
+def reconstruct(model, images, *, mode: str = "crop", ttt_steps=INFER_TTT_STEPS, mesh=None, stream_chunk=None,
+                fps: float = 1.0, size: int | None = None, progress: bool = False) -> Reconstruction:
     """Reconstruct a folder, a list of paths (images or videos) or an array [S,3,H,W] in [0, 1].
 
     Paths are loaded and preprocessed as the official demos do (`mode` crop|pad at width/long side
-    `size`); TTT models also return the fitted localization Scene (`rec.scene`).
+    `size`, default the model's own image size: 518 for the official models); TTT models also return
+    the fitted localization Scene (`rec.scene`), streamed or not.
     """
     import vggt3_jax
 
+    size = size or model.config.dino.img_size
     if isinstance(images, (str, os.PathLike)) or (isinstance(images, (list, tuple)) and images
                                                    and isinstance(images[0], (str, os.PathLike))):
         arr, frames = load_images(images, mode=mode, fps=fps, target=size, progress=progress)
@@ -150,11 +153,21 @@ def reconstruct(model, images, *, mode: str = "crop", ttt_steps=2, mesh=None, st
         arr = arr[0] if arr.ndim == 5 else arr
         frames = _as_frames(arr)
     scene = None
-    if model.config.mixer.kind == "ttt" and stream_chunk is None:
-        scene, preds = model.map(arr, ttt_steps=ttt_steps, mesh=mesh, return_predictions=True)
-        preds["images"] = arr[None]
+    if model.config.mixer.kind == "ttt":  # map: predictions and the fitted scene in one run (streamed too)
+        scene, preds = model.map(arr, ttt_steps=ttt_steps, mesh=mesh, stream_chunk=stream_chunk,
+                                 return_predictions=True)
     else:
         preds = model(arr, ttt_steps=ttt_steps, mesh=mesh, stream_chunk=stream_chunk)
     preds = vggt3_jax.with_geometry(dict(preds))
     preds = vggt3_jax.gather({k: v for k, v in preds.items() if k != "pose_enc_list"})
+    check_finite(preds)
     return Reconstruction({k: np.asarray(v)[0] for k, v in preds.items()}, frames, scene)
+
+
+def check_finite(preds: dict):
+    """Refuse predictions with NaN/Inf (a damaged checkpoint or input) before anything is written."""
+    bad = {k: int(np.size(v) - np.isfinite(v).sum()) for k, v in preds.items()
+           if np.issubdtype(np.asarray(v).dtype, np.floating) and not np.isfinite(v).all()}
+    if bad:
+        raise ValueError("the model's predictions are not finite (" + ", ".join(f"{k}: {n} NaN/Inf values"
+                         for k, n in bad.items()) + "); the checkpoint or the input is broken, nothing was written")

@@ -176,13 +176,16 @@ def mesh_scope(mesh):
     return jax.set_mesh(mesh) if mesh is not None else contextlib.nullcontext()
 
 
-def run(model, mode: str, images, *, mesh=None, stream_chunk=None, **kw):
-    """One call of the network -> (predictions with padding dropped and `images`, extras)."""
+def run(model, mode: str, images, *, mesh=None, stream_chunk=None, stats: dict | None = None, **kw):
+    """One call of the network -> (predictions with padding dropped and `images`, extras).
+
+    stats (streaming): receives `peak_device_bytes`, the largest compiled memory analysis of any step run.
+    """
     prep = prepare(model, mode, images, mesh=mesh, stream_chunk=stream_chunk, **kw)
     if stream_chunk is not None:
         from .streaming import stream
 
-        preds, extras = stream(model, mode, prep.inputs, stream_chunk, prep.opts, mesh)
+        preds, extras = stream(model, mode, prep.inputs, stream_chunk, prep.opts, mesh, stats)
     else:
         with mesh_scope(mesh):
             preds, extras = _apply(model.graphdef, model.placed_state(mesh), place(prep.inputs, mesh), mode, prep.opts)
@@ -197,3 +200,11 @@ def run(model, mode: str, images, *, mesh=None, stream_chunk=None, **kw):
         extras["ttt_steps"] = prep.opts.ttt_steps
     preds["images"] = prep.images
     return preds, extras
+
+
+def lower(model, mode: str, images, *, mesh=None, **kw):
+    """The jitted apply of one in-memory call, lowered: `.compile()` gives XLA's cost and memory
+    analysis and the HLO (benchmarks, the collectives test)."""
+    prep = prepare(model, mode, images, mesh=mesh, **kw)
+    with mesh_scope(mesh):
+        return _apply.lower(model.graphdef, model.placed_state(mesh), place(prep.inputs, mesh), mode, prep.opts)

@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..data.scenes import SceneData
+from ..options import INFER_TTT_STEPS
 from . import metrics
 
 PATCH = 14
@@ -72,7 +73,7 @@ def pointmap_scores(pred_pts, gt_pts, valid, key_idx, max_points: int = 20_000, 
     return out
 
 
-def evaluate(model, scene: SceneData, *, num_views: int | None = None, ttt_steps=2, mesh=None,
+def evaluate(model, scene: SceneData, *, num_views: int | None = None, ttt_steps=INFER_TTT_STEPS, mesh=None,
              stream_chunk=None, localization: bool = True) -> dict:
     """Every protocol the scene's ground truth supports, for `model` on the first `num_views` views."""
     import vggt3_jax
@@ -90,20 +91,22 @@ def evaluate(model, scene: SceneData, *, num_views: int | None = None, ttt_steps
         pred_pts = np.asarray(preds["world_points_from_depth"])[0]
         out["pointmap"] = pointmap_scores(pred_pts, gt_pts, valid, keyframes(len(scene.names)))
     if localization and model.config.mixer.kind == "ttt" and len(scene.names) >= 6:
-        out["localization"] = localization_scores(model, scene, ttt_steps)
+        out["localization"] = localization_scores(model, scene, ttt_steps, mesh=mesh, stream_chunk=stream_chunk)
     return out
 
 
-def localization_scores(model, scene: SceneData, ttt_steps=2) -> dict:
+def localization_scores(model, scene: SceneData, ttt_steps=INFER_TTT_STEPS, mesh=None, stream_chunk=None) -> dict:
     import vggt3_jax
 
     n = len(scene.names)
     query_idx = np.arange(4, n, 5)
     map_idx = np.setdiff1d(np.arange(n), query_idx)
     images = np.moveaxis(scene.images, -1, 1)[None].astype(np.float32)
-    fitted, m = model.map(images[:, map_idx], ttt_steps=ttt_steps, return_predictions=True)
-    q = vggt3_jax.with_geometry(dict(model.query(fitted, images[:, query_idx])))
-    m = vggt3_jax.with_geometry(dict(m))
+    fitted, m = model.map(images[:, map_idx], ttt_steps=ttt_steps, mesh=mesh, stream_chunk=stream_chunk,
+                          return_predictions=True)
+    q = vggt3_jax.gather(vggt3_jax.with_geometry(dict(model.query(fitted, images[:, query_idx], mesh=mesh,
+                                                                   stream_chunk=stream_chunk))))
+    m = vggt3_jax.gather(vggt3_jax.with_geometry(dict(m)))
     pred = np.zeros((n, 3, 4))
     pred[map_idx], pred[query_idx] = np.asarray(m["extrinsic"])[0], np.asarray(q["extrinsic"])[0]
     res = metrics.localization_errors(pred, scene.extrinsic, map_idx, query_idx,

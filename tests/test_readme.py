@@ -1,0 +1,37 @@
+"""Every Python block of the README runs, in order, against the tiny models: a documented snippet that
+breaks fails CI. The blocks name real checkpoints ("VGGT-1B", "vgg-ttt") and a photo folder; here those
+are a Hugging Face-style folder of the tiny fixture VGGT weights, the bundled (trained) demo VGG-T³ and
+the bundled example photos."""
+
+import os
+import re
+import shutil
+
+import pytest
+from util import assemble_weights
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def python_blocks() -> list[str]:
+    with open(os.path.join(ROOT, "README.md")) as f:
+        return re.findall(r"```python\n(.*?)```", f.read(), flags=re.S)
+
+
+def test_the_readme_has_python_blocks():
+    assert len(python_blocks()) >= 5
+
+
+@pytest.mark.slow
+def test_every_readme_python_block_runs(tmp_path, monkeypatch):
+    os.makedirs(tmp_path / "VGGT-1B")
+    assemble_weights("vggt_tiny", str(tmp_path / "VGGT-1B" / "model.safetensors"))
+    shutil.copytree(os.path.join(ROOT, "vggt3_jax", "demo", "model"), tmp_path / "vgg-ttt")
+    shutil.copytree(os.path.join(ROOT, "vggt3_jax", "demo", "example"), tmp_path / "photos")
+    monkeypatch.chdir(tmp_path)
+    namespace: dict = {}
+    for i, block in enumerate(python_blocks()):
+        try:
+            exec(compile(block, f"README.md python block {i + 1}", "exec"), namespace)
+        except Exception as e:  # name the block that broke
+            raise AssertionError(f"README python block {i + 1} failed: {type(e).__name__}: {e}\n{block}") from e
