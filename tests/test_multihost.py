@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 from util import assemble_weights, rel_err
 
 import vggt3_jax
@@ -19,6 +20,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_two_processes_equal_one(tmp_path):
     weights = assemble_weights("vggt3_tiny", str(tmp_path / "w.safetensors"))
     out = tmp_path / "out.npz"

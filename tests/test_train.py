@@ -161,6 +161,7 @@ def test_killed_run_resumes_on_the_same_loss_curve(scenes, tmp_path):
     final.close()
 
 
+@pytest.mark.slow
 def test_sharded_step_equals_single_device(scenes, tmp_path):
     # no checkpoints here: the checkpoint path is covered by the resume tests
     single = _trainer(scenes, tmp_path / "a", steps=2, save_every=0)
@@ -174,6 +175,7 @@ def test_sharded_step_equals_single_device(scenes, tmp_path):
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_cli_trains_bf16_with_view_range_adaptive_batch_and_aspect(scenes, tmp_path):
     from vggt3_jax import load_model
     from vggt3_jax.train.cli import main

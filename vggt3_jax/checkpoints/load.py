@@ -25,6 +25,8 @@ from .readers import hub_config, read_state_dict
 
 log = logging.getLogger("vggt3_jax")
 AUTO_PRESETS = ("vggt_1b", "vggt3_1b", "tiny", "tiny_ttt")  # tried in order when the weights decide
+DEMO_MODEL = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "demo", "model")
+SHORT_NAMES = {"demo": DEMO_MODEL}  # names that mean a bundled model when no such path exists
 
 
 def abstract_module(cfg: ModelConfig) -> VGGT:
@@ -108,7 +110,8 @@ def _check_finite(flat: dict, source: str):
 
 def load_model(path: str, config: Any = None, dtype: str = "float32", *, strict: bool = True,
                progress: bool = True) -> Model:
-    """Load an official weights file (.safetensors / .pt), a Hugging Face folder, or a saved model.
+    """Load an official weights file (.safetensors / .pt), a Hugging Face folder, or a saved model
+    ("demo" names the bundled demo model).
 
     `config` may be a ModelConfig, a preset name, or a JSON file in the official constructor-argument
     format; by default it comes from the saved model / the folder's config.json / the checkpoint's shapes.
@@ -116,6 +119,8 @@ def load_model(path: str, config: Any = None, dtype: str = "float32", *, strict:
     """
     check_dtype(dtype)
     path = os.fspath(path)
+    if not os.path.exists(path) and path in SHORT_NAMES:
+        path = SHORT_NAMES[path]
     if not os.path.exists(path):
         raise FileNotFoundError(f"checkpoint {path!r} does not exist (download the official weights yourself; "
                                 "the README's 'Real checkpoints' section says how)")
