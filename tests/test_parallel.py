@@ -82,6 +82,7 @@ def test_streaming_on_a_mesh(model):
     _assert_same(out, _reference(model, 13, 2))
 
 
+@pytest.mark.slow
 def test_softmax_runs_sharded_but_cannot_stream(vggt_tiny_weights):
     with jax.enable_x64(True):
         softmax = vggt3_jax.load_model(vggt_tiny_weights, config="tiny", dtype="float64", progress=False)
@@ -94,6 +95,7 @@ def test_softmax_runs_sharded_but_cannot_stream(vggt_tiny_weights):
         softmax(images, stream_chunk=4)
 
 
+@pytest.mark.slow
 def test_localization_on_a_sharded_scene(model):
     images = _images(13)
     plain, sharded = model.map(images[:, :12]), model.map(images[:, :12], mesh=make_mesh(views=8))
