@@ -10,7 +10,37 @@ import contextlib
 import json
 import os
 import shutil
+import signal
+import sys
 import tempfile
+import threading
+
+# Set by the command lines' SIGINT handler. A KeyboardInterrupt that lands inside a gc callback or a
+# library's `except BaseException` is swallowed by Python; checking the flag before every commit keeps
+# the promise anyway: an interrupted run writes nothing.
+INTERRUPTED = threading.Event()
+
+
+def raise_if_interrupted():
+    if INTERRUPTED.is_set():
+        raise KeyboardInterrupt
+
+
+def install_interrupt_handler():
+    """SIGINT sets INTERRUPTED and raises; a KeyboardInterrupt Python could only report as "ignored"
+    (raised in a gc callback) stays silent: the flag ends the run with the one line the CLIs print."""
+    def handler(signum, frame):
+        INTERRUPTED.set()
+        raise KeyboardInterrupt
+
+    default_hook = sys.unraisablehook
+
+    def unraisable(info):
+        if not issubclass(info.exc_type, KeyboardInterrupt):
+            default_hook(info)
+
+    signal.signal(signal.SIGINT, handler)
+    sys.unraisablehook = unraisable
 
 
 @contextlib.contextmanager
@@ -23,6 +53,7 @@ def atomic_file(path: str, mode: str = "w"):
     try:
         with os.fdopen(fd, mode) as f:
             yield f
+        raise_if_interrupted()
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
@@ -45,6 +76,7 @@ def staged_dir(out_dir: str):
     tmp = tempfile.mkdtemp(prefix=f".{os.path.basename(out_dir)}.partial-", dir=parent)
     try:
         yield tmp
+        raise_if_interrupted()
         os.makedirs(out_dir, exist_ok=True)
         for root, _, files in os.walk(tmp):
             rel = os.path.relpath(root, tmp)
@@ -66,6 +98,7 @@ def replaced_dir(path: str, overwrite: bool = False):
     tmp = tempfile.mkdtemp(prefix=f".tmp-{os.path.basename(path)}-", dir=parent)
     try:
         yield tmp
+        raise_if_interrupted()
         if os.path.exists(path):
             shutil.rmtree(path)
         os.replace(tmp, path)

@@ -89,6 +89,10 @@ def _peak_rss_gib() -> float:
 
 
 def cmd_reconstruct(args) -> int:
+    # imported before any long work: trimesh's first import catches BaseException, which would swallow
+    # a Ctrl-C that arrives while it runs (the run then finished with exit 0)
+    import trimesh  # noqa: F401
+
     import vggt3_jax
     from vggt3_jax import export
     from vggt3_jax.data import list_inputs

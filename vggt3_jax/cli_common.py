@@ -66,15 +66,22 @@ def user_errors() -> tuple:
 
 def run_command(fn, args, extra_errors: tuple = ()) -> int:
     """fn(args) -> exit code, with the shared one-line error reporting."""
+    from .atomic import install_interrupt_handler, raise_if_interrupted
+
+    install_interrupt_handler()
     fmt = warnings.formatwarning
     warnings.formatwarning = lambda msg, *a, **k: f"warning: {msg}\n"  # one line, no source excerpt
     try:
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", category=DeprecationWarning)
-            return fn(args)
-    except KeyboardInterrupt:
+            code = fn(args)
+            raise_if_interrupted()  # an interrupt some library swallowed still ends the run as one
+            return code
+    except KeyboardInterrupt:  # staged outputs were removed on the way up
         print("interrupted: nothing was written", file=sys.stderr)
-        return 130
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(130)  # not a normal exit: tearing down XLA's threads mid-compile can segfault (exit -11)
     except (*user_errors(), *extra_errors) as e:
         if os.environ.get("VGGT3_DEBUG"):
             raise
