@@ -51,9 +51,11 @@ def test_eight_devices():
     assert jax.device_count() == 8
 
 
+# every mesh with every view count (even, padded to the mesh, several views per device); the padded
+# count runs 2 inner steps and the others 1, so every mesh runs both (a step repeats the same psum'd fit)
 _FAST = {((1, 8), 13, 2), ((2, 4), 8, 1)}
-GRID = [pytest.param(m, n, st, marks=() if (m, n, st) in _FAST else pytest.mark.slow, id=f"{m[0]}x{m[1]}-n{n}-s{st}")
-        for m in [(1, 8), (2, 4), (1, 2)] for n in [8, 13, 24] for st in [1, 2]]
+GRID = [pytest.param(m, n, 2 if n == 13 else 1, marks=() if (m, n, 2 if n == 13 else 1) in _FAST else pytest.mark.slow,
+                     id=f"{m[0]}x{m[1]}-n{n}") for m in [(1, 8), (2, 4), (1, 2)] for n in [8, 13, 24]]
 
 
 @pytest.mark.parametrize("mesh_shape,n,steps", GRID)
