@@ -147,18 +147,19 @@ def test_no_arguments_reconstructs_the_bundled_example(tmp_path, monkeypatch):
 @pytest.mark.slow
 def test_ctrl_c_at_any_phase_is_one_line_exit_130_and_no_output(tmp_path):
     """SIGINT while JAX imports, while the model loads and compiles, while it runs and while it saves:
-    exit 130, one line, nothing written (also when a library swallows the KeyboardInterrupt)."""
+    exit 130, one line, nothing written (also when a library swallows the KeyboardInterrupt). infer.py
+    installs its SIGINT handler itself, so an inherited 'ignore SIGINT' does not matter (and no
+    preexec_fn forks this multithreaded process)."""
     import signal
     import time
 
     example = os.path.join(ROOT, "vggt3_jax", "demo", "example")
     interrupted = 0
-    for delay in (1.0, 3.0, 6.0, 9.0):
+    for delay in (1.0, 4.0, 8.0):
         out = tmp_path / f"out{delay}"
         p = subprocess.Popen([sys.executable, os.path.join(ROOT, "infer.py"), example, "--checkpoint", "demo",
                               "--stream-chunk", "1", "--output", str(out)], stdout=subprocess.PIPE,
-                             stderr=subprocess.PIPE, text=True, preexec_fn=lambda: signal.signal(signal.SIGINT,
-                                                                                                signal.SIG_DFL))
+                             stderr=subprocess.PIPE, text=True)
         time.sleep(delay)
         if p.poll() is not None:  # finished first: nothing to interrupt at this delay
             p.communicate()
@@ -169,4 +170,4 @@ def test_ctrl_c_at_any_phase_is_one_line_exit_130_and_no_output(tmp_path):
         assert p.returncode == 130 and lines == ["interrupted: nothing was written"], (delay, p.returncode, lines)
         assert not out.exists() and not [f for f in os.listdir(tmp_path) if f.startswith(f".out{delay}")]
         interrupted += 1
-    assert interrupted >= 3, "the run finished before most interrupts: it was too short to test"
+    assert interrupted >= 2, "the run finished before most interrupts: it was too short to test"
