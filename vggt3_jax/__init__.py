@@ -3,27 +3,42 @@
     model = vggt3_jax.load_model("model.safetensors")      # or a HF folder / a saved model
     preds = model(images)                                   # [S,3,H,W] in [0, 1]
     extrinsic, intrinsic = vggt3_jax.pose_encoding_to_extri_intri(preds["pose_enc"], images.shape[-2:])
+
+The public names below load on first use, so `python infer.py` can install its Ctrl-C handling
+(vggt3_jax.entry) before JAX itself is imported.
 """
 
-from .checkpoints.load import load_model
-from .config import ModelConfig, list_presets, preset, resolve_config
-from .linearization import linearize, trainable_mask
-from .localization import Scene
-from .model import Model, build_model
-from .ops.geometry import (
-                           closed_form_inverse_se3,
-                           extri_intri_to_pose_encoding,
-                           pose_encoding_to_extri_intri,
-                           unproject_depth_map_to_point_map,
-                           with_geometry,
-)
-from .options import INFER_TTT_STEPS, TRAIN_TTT_STEPS, RunOptions
-from .parallel import gather, make_mesh
-from .reconstruction import Reconstruction, reconstruct
+import importlib
 
-__all__ = [
-    "ModelConfig", "Model", "Scene", "RunOptions", "build_model", "load_model", "linearize", "trainable_mask",
-    "make_mesh", "gather", "reconstruct", "Reconstruction", "preset", "list_presets", "resolve_config",
-    "pose_encoding_to_extri_intri", "extri_intri_to_pose_encoding", "unproject_depth_map_to_point_map",
-    "closed_form_inverse_se3", "with_geometry", "INFER_TTT_STEPS", "TRAIN_TTT_STEPS",
-]
+_EXPORTS = {
+    "load_model": ".checkpoints.load",
+    "ModelConfig": ".config", "list_presets": ".config", "preset": ".config", "resolve_config": ".config",
+    "linearize": ".linearization", "trainable_mask": ".linearization",
+    "Scene": ".localization",
+    "Model": ".model", "build_model": ".model",
+    "closed_form_inverse_se3": ".ops.geometry", "extri_intri_to_pose_encoding": ".ops.geometry",
+    "pose_encoding_to_extri_intri": ".ops.geometry", "unproject_depth_map_to_point_map": ".ops.geometry",
+    "with_geometry": ".ops.geometry",
+    "INFER_TTT_STEPS": ".options", "TRAIN_TTT_STEPS": ".options", "RunOptions": ".options",
+    "gather": ".parallel", "make_mesh": ".parallel",
+    "Reconstruction": ".reconstruction", "reconstruct": ".reconstruction",
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(_EXPORTS[name], __name__), name)
+    else:  # a submodule, e.g. vggt3_jax.parallel
+        try:
+            value = importlib.import_module(f".{name}", __name__)
+        except ModuleNotFoundError as e:
+            if e.name != f"{__name__}.{name}":
+                raise
+            raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_EXPORTS))
