@@ -67,13 +67,18 @@ def write_json(path: str, obj, indent: int = 1):
         json.dump(obj, f, indent=indent, allow_nan=False)
 
 
+def _temp_dir_beside(path: str, prefix: str) -> str:
+    """A new temporary folder in `path`'s parent (created if needed): same file system, atomic renames."""
+    parent = os.path.dirname(path)
+    os.makedirs(parent, exist_ok=True)
+    return tempfile.mkdtemp(prefix=prefix, dir=parent)
+
+
 @contextlib.contextmanager
 def staged_dir(out_dir: str):
     """Yield a temporary folder next to `out_dir`; on success move its files into `out_dir` (merged)."""
     out_dir = os.path.abspath(out_dir)
-    parent = os.path.dirname(out_dir)
-    os.makedirs(parent, exist_ok=True)
-    tmp = tempfile.mkdtemp(prefix=f".{os.path.basename(out_dir)}.partial-", dir=parent)
+    tmp = _temp_dir_beside(out_dir, f".{os.path.basename(out_dir)}.partial-")
     try:
         yield tmp
         raise_if_interrupted()
@@ -93,9 +98,7 @@ def replaced_dir(path: str, overwrite: bool = False):
     path = os.path.abspath(os.fspath(path))
     if os.path.exists(path) and not overwrite:
         raise FileExistsError(f"{path} already exists (pass overwrite=True to replace it)")
-    parent = os.path.dirname(path)
-    os.makedirs(parent, exist_ok=True)
-    tmp = tempfile.mkdtemp(prefix=f".tmp-{os.path.basename(path)}-", dir=parent)
+    tmp = _temp_dir_beside(path, f".tmp-{os.path.basename(path)}-")
     try:
         yield tmp
         raise_if_interrupted()

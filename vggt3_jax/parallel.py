@@ -118,7 +118,7 @@ def global_array(x, sharding: NamedSharding) -> jax.Array:
 def replicate(tree, mesh: Mesh):
     """Every leaf of `tree` fully replicated on `mesh` (multi-host safe)."""
     sharding = NamedSharding(mesh, P())
-    return jax.tree.map(lambda a: global_array(a if jax.process_count() == 1 else np.asarray(a), sharding), tree)
+    return jax.tree.map(lambda a: global_array(a, sharding), tree)
 
 
 def gather(tree):

@@ -160,16 +160,10 @@ def place(inp: Inputs, mesh) -> Inputs:
         return jax.device_put(inp)
     views = NamedSharding(mesh, P("data", "views"))
     rep = NamedSharding(mesh, P())
-    put = functools.partial(_put, mesh=mesh)
+    put = parallel.global_array  # one explicit transfer; per-process shards on multi-host meshes
     return Inputs(put(inp.images, views), put(inp.view_mask, views),
                   jax.tree.map(lambda a: put(a, rep), inp.fast_weights),
                   None if inp.map_cam_tokens is None else put(inp.map_cam_tokens, rep))
-
-
-def _put(x, sharding, mesh):
-    if isinstance(x, jax.Array) and x.is_fully_addressable:
-        return jax.device_put(x, sharding)
-    return parallel.global_array(x, sharding)
 
 
 def mesh_scope(mesh):
