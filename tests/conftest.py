@@ -7,13 +7,14 @@ import tempfile
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8").strip()
 
-import jax  # noqa: E402
+# Through the environment, so the command lines the tests start (train.py, infer.py, the multi-host
+# workers, the notebook kernel) share the cache: otherwise each subprocess recompiles from scratch.
+os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ.get("JAX_CC_DIR", os.path.join(tempfile.gettempdir(),
+                                                                                    "vggt3_jax_cc"))
+os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+
+import jax  # noqa: E402  (reads the settings above)
 import pytest  # noqa: E402
-
-jax.config.update("jax_compilation_cache_dir",
-                  os.environ.get("JAX_CC_DIR", os.path.join(tempfile.gettempdir(), "vggt3_jax_cc")))
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-
 from util import assemble_weights  # noqa: E402
 
 

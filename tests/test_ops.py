@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from vggt3_jax.ops.activations import activate_head, activate_pose
-from vggt3_jax.ops.attention import attention_reference, entropy_scale, sdpa
+from vggt3_jax.ops.attention import attention_per_head, attention_reference, entropy_scale, sdpa
 from vggt3_jax.ops.posembed import uv_sincos_embed
 from vggt3_jax.ops.resize import resize_bicubic_antialias, resize_bilinear_align_corners
 from vggt3_jax.ops.rope import patch_positions, rope_2d
@@ -50,10 +50,36 @@ def test_rope_is_relative_and_identity_at_zero():
 
 def test_sdpa_matches_reference_and_entropy_scale():
     q, k, v = (jnp.asarray(RNG.normal(size=(2, 7, 3, 8)), jnp.float32) for _ in range(3))
-    np.testing.assert_allclose(np.asarray(sdpa(q, k, v)), np.asarray(attention_reference(q, k, v, scale=8**-0.5)),
-                               atol=2e-6)
+    want = np.asarray(attention_reference(q, k, v, scale=8**-0.5))
+    for impl in ("auto", "library", "per_head"):
+        np.testing.assert_allclose(np.asarray(sdpa(q, k, v, impl=impl)), want, atol=2e-6, err_msg=impl)
     assert entropy_scale(100, 1000) == 1.0  # never sharpens below the reference length
     assert entropy_scale(1000**2, 1000) == pytest.approx(2.0)
+    with pytest.raises(ValueError, match="per_head"):
+        sdpa(q, k, v, impl="flash")
+
+
+def test_attention_implementations_agree_with_padded_keys(x64):
+    """The per-head loop is the same function as the einsum reference (float64: to round-off) and as the
+    library call (float32), with padded keys excluded exactly; bf16 operands stay near float32."""
+    q, k, v = (RNG.normal(size=(3, 9, 4, 8)) for _ in range(3))
+    mask = np.ones((3, 9), bool)
+    mask[1, 5:] = False
+    mask[2, 1:] = False
+    want = np.asarray(attention_reference(*map(jnp.asarray, (q, k, v)), scale=0.3, key_mask=jnp.asarray(mask)))
+    got = np.asarray(attention_per_head(*map(jnp.asarray, (q, k, v)), scale=0.3, key_mask=jnp.asarray(mask)))
+    assert got.dtype == np.float64
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-13)
+    # padded keys change nothing: the same rows with those keys removed
+    np.testing.assert_allclose(got[1:2], np.asarray(
+        attention_per_head(jnp.asarray(q[1:2]), *(jnp.asarray(t[1:2, :5]) for t in (k, v)), scale=0.3)), rtol=1e-12)
+    f32 = [jnp.asarray(t, jnp.float32) for t in (q, k, v)]
+    for impl in ("library", "per_head"):
+        out = np.asarray(sdpa(*f32, scale=0.3, key_mask=jnp.asarray(mask), impl=impl))
+        np.testing.assert_allclose(out, want, rtol=1e-5, atol=2e-6, err_msg=impl)
+        low = sdpa(*f32, scale=0.3, key_mask=jnp.asarray(mask), dtype=jnp.bfloat16, impl=impl)
+        assert low.dtype == jnp.bfloat16
+        np.testing.assert_allclose(np.asarray(low, np.float32), want, atol=0.05, err_msg=impl)
 
 
 def test_bilinear_align_corners_reproduces_affine_maps_and_corners():

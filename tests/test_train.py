@@ -168,6 +168,7 @@ def test_sharded_step_equals_single_device(scenes, tmp_path):
     sharded = _trainer(scenes, tmp_path / "b", steps=2, save_every=0, mesh=make_mesh(views=4, data=2))
     h1, h2 = single.run(2, progress=False), sharded.run(2, progress=False)
     single.close(), sharded.close()
+    assert sharded.step_fn._cache_size() == 1, "the second sharded step compiled the program again"
     np.testing.assert_allclose([h["total"] for h in h2], [h["total"] for h in h1], rtol=1e-5)
     # parameters after two AdamW steps: Adam divides by sqrt(v), so summation-order noise in near-zero
     # gradient entries shows up as up to ~0.3% of one step's update (lr ~1e-3): bound it at 1%

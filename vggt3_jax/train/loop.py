@@ -65,6 +65,8 @@ class Trainer:
                                                   (self.train, self.frozen, self.rest))
         self.tx = optimizer(cfg, data.nominal_images)
         self.opt_state = self.tx.init(self.train)
+        if mesh is not None:  # as the step returns it: otherwise the second step compiles the program again
+            self.opt_state = parallel.replicate(self.opt_state, mesh)
         self.step_fn = make_step(self.graphdef, self.tx, cfg, mesh)
         self.step = 0
         # Synchronous saves on CPU meshes (fake devices in tests), asynchronous on GPU/TPU. The CI hang
@@ -83,7 +85,9 @@ class Trainer:
         latest = self.ckpt.latest_step() if step is None else step
         if latest is None:
             return False
-        abstract = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), self._state())
+        # restored where the live state is (replicated over the mesh), so the next step reuses the program
+        abstract = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=a.sharding),
+                                self._state())
         got = self.ckpt.restore(latest, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract),
                                                                 meta=ocp.args.JsonRestore()))
         self.train, self.opt_state = got.state["train"], got.state["opt_state"]
