@@ -108,6 +108,7 @@ def _bad_cases(tmp, photos, ckpt):
         ([img, "--checkpoint", ckpt, "--config", "tiny"], "does not match the model"),
         ([img, "--output", str(tmp / "afile" / "out")], "output folder is not writable"),
         ([img, "--size", "50"], "--size 50: expected a positive multiple of 14"),
+        ([img, "--stream-chunk", "0"], "--stream-chunk 0: expected a positive number of views or 'auto'"),
     ]
 
 

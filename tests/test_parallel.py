@@ -79,6 +79,27 @@ def test_streaming_equals_in_memory(model, chunk):
     _assert_same(model(_images(13, b=2), ttt_steps=2, stream_chunk=chunk), _reference(model, 13, 2))
 
 
+def test_auto_chunk_fits_the_memory_budget(model):
+    """stream_chunk="auto": in memory when all fits, else a minibatch whose compiled footprint is under the
+    budget (and so is every step the streamed run measured), same outputs; below one view, MemoryError."""
+    from vggt3_jax import runtime
+    from vggt3_jax.budget import footprint
+
+    images = _images(13, b=2)
+    fp = {v: footprint(model, "predict", images, v, ttt_steps=2) for v in (1, 3, 13)}
+    stats = {}
+    runtime.run(model, "predict", images, ttt_steps=2, stream_chunk="auto", memory_budget=fp[13], stats=stats)
+    assert stats["stream_chunk"] is None and "peak_device_bytes" not in stats
+    preds, _ = runtime.run(model, "predict", images, ttt_steps=2, stream_chunk="auto", memory_budget=fp[3],
+                           stats=stats)
+    chunk = stats["stream_chunk"]
+    assert 1 <= chunk < 13 and footprint(model, "predict", images, chunk, ttt_steps=2) <= fp[3], stats
+    assert stats["peak_device_bytes"] <= fp[3], (stats, fp)
+    _assert_same(preds, _reference(model, 13, 2))
+    with pytest.raises(MemoryError, match="one view per device"):
+        runtime.run(model, "predict", images, stream_chunk="auto", memory_budget=fp[1] - 1)
+
+
 def test_streaming_on_a_mesh(model):
     out = model(_images(13, b=2), ttt_steps=2, stream_chunk=2, mesh=make_mesh(views=4, data=2))
     _assert_same(out, _reference(model, 13, 2))

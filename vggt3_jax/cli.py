@@ -12,7 +12,7 @@ import resource
 import sys
 import time
 
-from .cli_common import UsageError, add_run_args, parse_mesh, parse_steps, run_command, with_mixer
+from .cli_common import UsageError, add_run_args, parse_chunk, parse_mesh, parse_steps, run_command, with_mixer
 
 COMMANDS = ("reconstruct", "localize", "convert", "view")
 DEMO_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "demo")  # model/ and example/
@@ -106,11 +106,12 @@ def cmd_reconstruct(args) -> int:
         raise UsageError(f"--conf-percentile {args.conf_percentile}: expected a percentile in [0, 100]")
     export.check_writable(args.output)
     steps, mesh, _ = parse_steps(args.ttt_steps), parse_mesh(args.mesh), _size(args.size)
+    chunk = parse_chunk(args.stream_chunk)
     files, _ = list_inputs(args.inputs)  # bad paths are reported before any model is loaded
     t0 = time.time()
     model = load(args)  # also settles --size
     rec = vggt3_jax.reconstruct(model, files, mode=args.mode, ttt_steps=steps, mesh=mesh,
-                                stream_chunk=args.stream_chunk, fps=args.fps, size=args.size, progress=True)
+                                stream_chunk=chunk, fps=args.fps, size=args.size, progress=True)
     summary = rec.save(args.output, conf_percentile=args.conf_percentile, source=args.points)
     print(f"reconstructed {summary['views']} views -> {summary['out_dir']}: {summary['points']:,} points kept "
           f"(conf ≥ p{args.conf_percentile:g}), {time.time() - t0:.1f} s, peak host memory {_peak_rss_gib():.2f} GiB")

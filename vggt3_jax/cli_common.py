@@ -29,7 +29,17 @@ def add_run_args(p, *, checkpoint_help: str, checkpoint_required: bool = False):
     p.add_argument("--ttt-steps", default=str(INFER_TTT_STEPS), choices=TTT_STEP_CHOICES,
                    help=f"TTT inner steps (default {INFER_TTT_STEPS}, the official inference setting)")
     p.add_argument("--mesh", help="shard views over devices: V (views) or DxV (data×views), e.g. 8 or 1x8")
-    p.add_argument("--stream-chunk", type=int, help="stream views through the device(s) this many at a time")
+    p.add_argument("--stream-chunk", metavar="N|auto",
+                   help="stream views through the device(s) N at a time; auto: as many as fit the free memory")
+
+
+def parse_chunk(text: str | None):
+    """--stream-chunk: None, a positive view count or 'auto'."""
+    if text is None or text == "auto":
+        return text
+    if not text.isdigit() or int(text) < 1:
+        raise UsageError(f"--stream-chunk {text}: expected a positive number of views or 'auto'")
+    return int(text)
 
 
 def parse_mesh(spec: str | None):
@@ -61,7 +71,7 @@ def user_errors() -> tuple:
     from .data.images import InputError
 
     return (InputError, UsageError, CheckpointMismatchError, FileNotFoundError, FileExistsError, ImportError,
-            ValueError)
+            ValueError, MemoryError)
 
 
 def run_command(fn, args, extra_errors: tuple = ()) -> int:

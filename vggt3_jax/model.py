@@ -71,7 +71,7 @@ class Model:
         return Model(nnx.merge(graphdef, state))
 
     def __call__(self, images, *, ttt_steps: int | str = INFER_TTT_STEPS, frames_chunk: int = FRAMES_CHUNK,
-                 view_mask=None, mesh=None, stream_chunk: int | None = None) -> dict:
+                 view_mask=None, mesh=None, stream_chunk: int | str | None = None) -> dict:
         """images [S,3,H,W] or [B,S,3,H,W], float in [0, 1], H and W multiples of the patch size.
 
         ttt_steps (TTT mixers only): inner steps, 1 | 2 (the official inference setting) | "auto"
@@ -81,6 +81,7 @@ class Model:
         masked views to a multiple of the views axis; outputs are sharded jax Arrays (see `gather`).
         stream_chunk: stream the views through the device(s) in minibatches of this many views per
         device (TTT models): device memory is set by the minibatch, not by S; outputs are numpy.
+        "auto" picks the largest minibatch that fits the device's free memory (in memory if all fits).
         Returns the official keys: pose_enc [B,S,9], pose_enc_list (4 × [B,S,9]), depth [B,S,H,W,1],
         depth_conf [B,S,H,W], world_points [B,S,H,W,3], world_points_conf [B,S,H,W], images.
         """
@@ -89,7 +90,7 @@ class Model:
         return preds
 
     def map(self, images, *, ttt_steps: int | str = INFER_TTT_STEPS, frames_chunk: int = FRAMES_CHUNK, mesh=None,
-            stream_chunk: int | None = None, return_predictions: bool = False):
+            stream_chunk: int | str | None = None, return_predictions: bool = False):
         """Fit the fast weights of every TTT layer on `images`: a Scene that `query` localizes against
         (with return_predictions, also the mapping views' predictions: (scene, preds))."""
         from .localization import Scene
@@ -100,7 +101,7 @@ class Model:
         return (scene, preds) if return_predictions else scene
 
     def query(self, scene, images, *, frames_chunk: int = FRAMES_CHUNK, mesh=None,
-              stream_chunk: int | None = None) -> dict:
+              stream_chunk: int | str | None = None) -> dict:
         """Poses (in the scene's frame), depth and points of new images with the scene's frozen fast weights."""
         preds, _ = runtime.run(self, "query", images, frames_chunk=frames_chunk, mesh=mesh,
                                stream_chunk=stream_chunk, scene=scene)

@@ -94,6 +94,9 @@ def pad_views(images, view_mask, total: int):
     mask = np.ones((b, s), np.float32) if view_mask is None else np.asarray(jax.device_get(view_mask), np.float32)
     if total == s:
         return images, mask
+    if isinstance(images, jax.ShapeDtypeStruct):  # shapes only (budget.footprint lowers without data)
+        images = jax.ShapeDtypeStruct((b, total, *images.shape[2:]), images.dtype)
+        return images, np.concatenate([mask, np.zeros((b, total - s), np.float32)], axis=1)
     pad = np.zeros((b, total - s, *images.shape[2:]), images.dtype)
     if isinstance(images, jax.Array):  # stays on the device; the zeros go up explicitly
         images = jnp.concatenate([images, jax.device_put(pad, images.sharding)], axis=1)

@@ -79,8 +79,9 @@ def _apply(graphdef, state, inp: Inputs, mode: str, opts: RunOptions):
 
 
 def validate_images(images, patch_size: int):
-    """[S,3,H,W] or [B,S,3,H,W] float images in [0, 1] -> 5-D (host numpy or the caller's jax Array)."""
-    arr = images if isinstance(images, jax.Array) else np.asarray(images)
+    """[S,3,H,W] or [B,S,3,H,W] float images in [0, 1] -> 5-D (host numpy or the caller's jax Array;
+    a 5-D jax.ShapeDtypeStruct is checked by shape and dtype only)."""
+    arr = images if isinstance(images, (jax.Array, jax.ShapeDtypeStruct)) else np.asarray(images)
     if arr.ndim == 4:
         arr = arr[None]
     if arr.ndim != 5 or arr.shape[2] != 3:
@@ -129,7 +130,7 @@ def prepare(model, mode: str, images, *, view_mask=None, mesh=None, stream_chunk
                          "views at once and cannot stream; run it in memory or sharded (mesh=)")
     if stream_chunk is not None and (isinstance(stream_chunk, bool) or not isinstance(stream_chunk, int)
                                      or stream_chunk < 1):
-        raise ValueError(f"stream_chunk must be a positive number of views, got {stream_chunk!r}")
+        raise ValueError(f"stream_chunk must be a positive number of views or 'auto', got {stream_chunk!r}")
     images = validate_images(images, cfg.patch_size)
     b, s = images.shape[:2]
     mask = _mask(view_mask, (b, s))
@@ -173,8 +174,19 @@ def mesh_scope(mesh):
 def run(model, mode: str, images, *, mesh=None, stream_chunk=None, stats: dict | None = None, **kw):
     """One call of the network -> (predictions with padding dropped and `images`, extras).
 
-    stats (streaming): receives `peak_device_bytes`, the largest compiled memory analysis of any step run.
+    stream_chunk: views per device per streamed step, or "auto" (`budget.choose_chunk`: the largest that
+    fits the device's free memory, or in memory when all fits; `memory_budget=` bytes overrides the free
+    memory). stats (streaming): receives `peak_device_bytes`, the largest compiled memory analysis of any
+    step run, and `stream_chunk`, the minibatch used.
     """
+    memory_budget = kw.pop("memory_budget", None)
+    if stream_chunk == "auto":
+        from .budget import choose_chunk
+
+        stream_chunk = choose_chunk(model, mode, validate_images(images, model.config.patch_size), mesh=mesh,
+                                    budget=memory_budget, **kw)
+    if stats is not None:
+        stats["stream_chunk"] = stream_chunk
     prep = prepare(model, mode, images, mesh=mesh, stream_chunk=stream_chunk, **kw)
     if stream_chunk is not None:
         from .streaming import stream
@@ -198,7 +210,18 @@ def run(model, mode: str, images, *, mesh=None, stream_chunk=None, stats: dict |
 
 def lower(model, mode: str, images, *, mesh=None, **kw):
     """The jitted apply of one in-memory call, lowered: `.compile()` gives XLA's cost and memory
-    analysis and the HLO (benchmarks, the collectives test)."""
+    analysis and the HLO (benchmarks, the collectives test, budget). `images` may be a 5-D
+    jax.ShapeDtypeStruct: then nothing is transferred (any N can be lowered)."""
     prep = prepare(model, mode, images, mesh=mesh, **kw)
+    if isinstance(prep.inputs.images, jax.ShapeDtypeStruct):
+        inputs = jax.tree.map(lambda a: jax.ShapeDtypeStruct(np.shape(a), a.dtype), prep.inputs)
+        if mesh is not None:
+            views, rep = NamedSharding(mesh, P("data", "views")), NamedSharding(mesh, P())
+            shard = lambda a, sh: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=sh)  # noqa: E731
+            inputs = Inputs(shard(inputs.images, views), shard(inputs.view_mask, views),
+                            jax.tree.map(lambda a: shard(a, rep), inputs.fast_weights),
+                            None if inputs.map_cam_tokens is None else shard(inputs.map_cam_tokens, rep))
+    else:
+        inputs = place(prep.inputs, mesh)
     with mesh_scope(mesh):
-        return _apply.lower(model.graphdef, model.placed_state(mesh), place(prep.inputs, mesh), mode, prep.opts)
+        return _apply.lower(model.graphdef, model.placed_state(mesh), inputs, mode, prep.opts)

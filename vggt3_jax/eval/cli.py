@@ -15,7 +15,7 @@ import time
 import numpy as np
 
 from ..atomic import write_json
-from ..cli_common import add_run_args, parse_mesh, parse_steps, run_command, with_mixer
+from ..cli_common import add_run_args, parse_chunk, parse_mesh, parse_steps, run_command, with_mixer
 
 
 def _flat(d: dict, prefix: str = "") -> dict:
@@ -53,6 +53,7 @@ def cmd_run(args) -> int:
     from .protocols import evaluate
 
     export.check_writable(args.output)
+    chunk = parse_chunk(args.stream_chunk)
     model = vggt3_jax.load_model(args.checkpoint, config=args.config, progress=True)
     model = with_mixer(model, args.mixer, args.checkpoint)
     results = {}
@@ -60,7 +61,7 @@ def cmd_run(args) -> int:
         t = time.time()
         name = os.path.basename(os.path.normpath(folder))
         results[name] = evaluate(model, load_scene(folder), num_views=args.views, ttt_steps=parse_steps(args.ttt_steps),
-                                 mesh=parse_mesh(args.mesh), stream_chunk=args.stream_chunk)
+                                 mesh=parse_mesh(args.mesh), stream_chunk=chunk)
         print(f"{name}: " + ", ".join(f"{k}={v:.4g}" for k, v in _flat(results[name]).items()
                                      if k.split(".")[-1] in ("ate", "mAA30", "abs_rel", "chamfer"))
               + f" ({time.time() - t:.1f} s)")

@@ -1,0 +1,28 @@
+"""The benchmark scripts run where they are meant to skip or shrink: gpu.py --smoke on CPU, vs_pytorch.py
+without the official source."""
+
+import os
+import sys
+
+import pytest
+
+BENCH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks")
+sys.path.insert(0, BENCH)
+
+
+@pytest.mark.slow
+def test_gpu_benchmark_smoke_runs_on_cpu(capsys):
+    import gpu
+
+    gpu.main(["--smoke", "--views", "2", "--no-torch"])
+    out = capsys.readouterr().out
+    rows = [line.split() for line in out.splitlines() if line.startswith("tiny")]
+    names = {" ".join(r[:2]) if r[1] == "stream" else r[0] for r in rows if r[-1].endswith("%")}
+    assert names == {"tiny_ttt", "tiny_ttt stream", "tiny"}, out
+
+
+def test_vs_pytorch_says_why_it_skips(capsys, tmp_path):
+    import vs_pytorch
+
+    vs_pytorch.main(["--official", str(tmp_path)])
+    assert capsys.readouterr().out.startswith("skipped: ")
