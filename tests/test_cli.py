@@ -83,6 +83,20 @@ def test_localize_and_convert(reconstruction, photos, ckpt, tmp_path, capsys):
     assert np.load(tmp_path / "one" / "predictions.npz")["depth"].shape[0] == 1
 
 
+def test_overwrite_replaces_the_whole_output_folder(photos, ckpt, tmp_path, capsys):
+    out = tmp_path / "out"
+    run = [str(photos / "img0.jpg"), "--checkpoint", ckpt, "--size", "70", "--output", str(out)]
+    assert cli.main([str(photos), *run[1:]]) == 0  # 3 views
+    (out / "mine.txt").write_text("the user's own file")
+    assert cli.main(run) == 2 and "--overwrite" in capsys.readouterr().err
+    assert (out / "mine.txt").exists() and len(os.listdir(out / "depth")) > 1  # refused: untouched
+    assert cli.main([*run, "--overwrite"]) == 0
+    assert not (out / "mine.txt").exists()  # replaced whole: no file of the earlier run is left beside
+    assert np.load(out / "predictions.npz")["depth"].shape[0] == 1
+    assert len(json.loads((out / "cameras.json").read_text())["views"]) == 1
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary left behind
+
+
 def _bad_cases(tmp, photos, ckpt):
     (tmp / "empty").mkdir()
     (tmp / "txt").mkdir()
@@ -94,19 +108,24 @@ def _bad_cases(tmp, photos, ckpt):
     (tmp / "bad.mp4").write_bytes(b"\0" * 64)
     (tmp / "bad.safetensors").write_bytes(b"\0" * 64)
     (tmp / "afile").write_text("x")
+    (tmp / "used").mkdir()
+    (tmp / "used" / "depth_0.png").write_bytes(b"a previous run's output")
     img = str(photos / "img0.jpg")
     return [
         ([str(tmp / "missing")], "missing: no such file or folder"),
         ([str(tmp / "empty")], "empty: the folder is empty"),
         ([str(tmp / "txt")], "no images found"),
         ([str(tmp / "trunc.jpg")], "trunc.jpg: truncated JPEG"),
-        ([str(tmp / "fake.jpg")], "fake.jpg: truncated JPEG"),
+        ([str(tmp / "fake.jpg")], "fake.jpg: not a JPEG file (it holds text); expected a JPEG image"),
         ([str(tmp / "huge.png")], "huge.png: 20000×14 pixels; expected at most 16384"),
         ([str(tmp / "bad.mp4")], "bad.mp4: not a readable video"),
         ([img, "--checkpoint", str(tmp / "bad.safetensors")], "bad.safetensors: not a readable safetensors"),
         ([img, "--checkpoint", ckpt, "--model", "vggt"], "this is a vggt3 checkpoint; --model vggt expected"),
         ([img, "--checkpoint", ckpt, "--config", "tiny"], "does not match the model"),
-        ([img, "--output", str(tmp / "afile" / "out")], "output folder is not writable"),
+        ([img, "--output", str(tmp / "afile" / "out")], "afile is a file, so no output folder can be made there"),
+        ([img, "--output", str(tmp / "afile")], "afile: is an existing file; expected a folder for the outputs"),
+        ([img, "--output", str(tmp / "used")], "used: the output folder is not empty (1 entries); pass --overwrite"),
+        ([img, "--fps", "0"], "--fps 0: expected a positive number of frames per second"),
         ([img, "--size", "50"], "--size 50: expected a positive multiple of 14"),
         ([img, "--stream-chunk", "0"], "--stream-chunk 0: expected a positive number of views or 'auto'"),
     ]
@@ -121,7 +140,9 @@ def test_bad_input_table(tmp_path, photos, ckpt, capsys):
         err = capsys.readouterr().err
         assert code == 2, (argv, err)
         assert message in err and err.count("\n") <= 2 and "Traceback" not in err, (argv, err)
-        assert not out.exists() and not any(p.name.startswith(".never.partial") for p in tmp_path.iterdir())
+        temps = [p for p in tmp_path.iterdir() if p.name.startswith((".never.", ".tmp-", ".old-"))]
+        assert not out.exists() and not temps, temps
+    assert os.listdir(tmp_path / "used") == ["depth_0.png"]  # a refused --output is left as it was
 
 
 def test_real_process_exit_code_and_no_traceback(tmp_path):

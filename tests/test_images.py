@@ -1,5 +1,6 @@
 """Image and video loading and the official preprocessing, on files the tests write."""
 
+import os
 import warnings
 
 import cv2
@@ -85,8 +86,11 @@ def test_truncated_and_fake_images(tmp_path):
     with pytest.raises(InputError, match="t.jpg: truncated JPEG"):
         read_image(str(tmp_path / "t.jpg"))
     (tmp_path / "fake.png").write_bytes(b"not a png at all" * 4 + b"IEND")
-    with pytest.raises(InputError, match="fake.png: not a readable image"):
+    with pytest.raises(InputError, match=r"fake.png: not a PNG file \(it holds text\); expected a PNG image"):
         read_image(str(tmp_path / "fake.png"))
+    (tmp_path / "zip.jpg").write_bytes(b"PK\x03\x04" + bytes(60))
+    with pytest.raises(InputError, match=r"zip.jpg: not a JPEG file \(it holds a zip archive file\)"):
+        read_image(str(tmp_path / "zip.jpg"))
     cv2.imwrite(str(tmp_path / "huge.png"), np.zeros((2, 20000), np.uint8))
     with pytest.raises(InputError, match="at most 16384 pixels per side"):
         read_image(str(tmp_path / "huge.png"))
@@ -130,3 +134,40 @@ def test_video_frames_are_sampled(tmp_path):
     (tmp_path / "bad.mp4").write_bytes(b"\0" * 100)
     with pytest.raises(InputError, match="bad.mp4: not a readable video"):
         load_images(str(tmp_path / "bad.mp4"))
+
+
+def test_video_is_sampled_by_timestamp(tmp_path):
+    """fps=2 of a 5 fps video is 2 frames per second (the first of every half second), not every 2nd
+    frame (2.5 per second); fps must be positive."""
+    path = str(tmp_path / "v.avi")
+    writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), 5.0, (32, 24))
+    for i in range(10):
+        writer.write(np.full((24, 32, 3), i * 20, np.uint8))
+    writer.release()
+    _, frames = load_images(path, fps=2.0, target=28)
+    assert [f.name for f in frames] == [f"v_{i:06d}.png" for i in (0, 3, 5, 8)]
+    assert len(load_images(path, fps=30.0, target=28)[1]) == 10  # faster than the video: every frame
+    for bad in (0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="fps must be a positive number"):
+            load_images(path, fps=bad, target=28)
+
+
+def test_same_file_names_from_two_folders_stay_apart(tmp_path):
+    for scene in ("llff_fern", "llff_flower"):
+        (tmp_path / scene / "images").mkdir(parents=True)
+        for i in range(2):
+            cv2.imwrite(str(tmp_path / scene / "images" / f"img{i}.jpg"), _rgb(30, 40))
+    cv2.imwrite(str(tmp_path / "solo.jpg"), _rgb(30, 40))
+    paths = [str(tmp_path / s / "images") for s in ("llff_fern", "llff_flower")] + [str(tmp_path / "solo.jpg")] * 2
+    _, frames = load_images(paths, target=28)
+    assert [f.name for f in frames] == ["llff_fern_images_img0.jpg", "llff_fern_images_img1.jpg",
+                                        "llff_flower_images_img0.jpg", "llff_flower_images_img1.jpg",
+                                        "solo.jpg", "solo_2.jpg"]
+
+
+def test_subfolders_are_named_when_skipped(tmp_path):
+    cv2.imwrite(str(tmp_path / "a.jpg"), _rgb(30, 40))
+    (tmp_path / "more").mkdir()
+    with pytest.warns(UserWarning, match=r"skipping 1 subfolder\(s\) \(folders are not read recursively"):
+        files, _ = list_inputs(str(tmp_path))
+    assert [os.path.basename(f) for f in files] == ["a.jpg"]

@@ -102,8 +102,19 @@ def replaced_dir(path: str, overwrite: bool = False):
     try:
         yield tmp
         raise_if_interrupted()
-        if os.path.exists(path):
-            shutil.rmtree(path)
-        os.replace(tmp, path)
+        if not os.path.exists(path):
+            os.replace(tmp, path)
+            return
+        # the old folder steps aside first and goes only once the new one is in place: a failure at
+        # any point leaves one complete folder at `path`
+        old = _temp_dir_beside(path, f".old-{os.path.basename(path)}-")
+        os.replace(path, os.path.join(old, "previous"))
+        try:
+            os.replace(tmp, path)
+        except BaseException:
+            os.replace(os.path.join(old, "previous"), path)
+            raise
+        finally:
+            shutil.rmtree(old, ignore_errors=True)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

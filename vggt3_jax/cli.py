@@ -7,6 +7,7 @@ culprit and what was expected, exit code 2, no traceback and no partial outputs.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import resource
 import sys
@@ -41,7 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                                         "percentile (0-100)")
     r.add_argument("--points", choices=["depth", "pointmap"], default="depth",
                    help="points from unprojected depth (default) or the point head")
-    r.add_argument("--output", default="output", help="output folder")
+    r.add_argument("--output", default="output", help="output folder (new or empty, unless --overwrite)")
+    r.add_argument("--overwrite", action="store_true", help="replace a non-empty --output (atomically)")
     q = sub.add_parser("localize", help="poses of new images in a reconstructed scene")
     q.add_argument("images", nargs="+")
     q.add_argument("--scene", required=True, help="a reconstruction folder (with scene.npz) or a scene .npz")
@@ -56,6 +58,12 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("folder")
     v.add_argument("--port", type=int, default=8080)
     return parser
+
+
+def _fps(fps: float) -> float:
+    if not (math.isfinite(fps) and fps > 0):
+        raise UsageError(f"--fps {fps:g}: expected a positive number of frames per second, e.g. 1 or 0.5")
+    return fps
 
 
 def _size(size: int | None) -> int | None:
@@ -104,15 +112,16 @@ def cmd_reconstruct(args) -> int:
         args.inputs = [os.path.join(DEMO_DIR, "example")]
     if not 0 <= args.conf_percentile <= 100:
         raise UsageError(f"--conf-percentile {args.conf_percentile}: expected a percentile in [0, 100]")
-    export.check_writable(args.output)
-    steps, mesh, _ = parse_steps(args.ttt_steps), parse_mesh(args.mesh), _size(args.size)
+    export.check_writable(args.output, args.overwrite)
+    steps, mesh, _, _ = parse_steps(args.ttt_steps), parse_mesh(args.mesh), _size(args.size), _fps(args.fps)
     chunk = parse_chunk(args.stream_chunk)
     files, _ = list_inputs(args.inputs)  # bad paths are reported before any model is loaded
     t0 = time.time()
     model = load(args)  # also settles --size
     rec = vggt3_jax.reconstruct(model, files, mode=args.mode, ttt_steps=steps, mesh=mesh,
                                 stream_chunk=chunk, fps=args.fps, size=args.size, progress=True)
-    summary = rec.save(args.output, conf_percentile=args.conf_percentile, source=args.points)
+    summary = rec.save(args.output, conf_percentile=args.conf_percentile, source=args.points,
+                       overwrite=args.overwrite)
     print(f"reconstructed {summary['views']} views -> {summary['out_dir']}: {summary['points']:,} points kept "
           f"(conf ≥ p{args.conf_percentile:g}), {time.time() - t0:.1f} s, peak host memory {_peak_rss_gib():.2f} GiB")
     return 0
@@ -131,7 +140,7 @@ def cmd_localize(args) -> int:
     model = load(args)
     if model.config.to_dict()["aggregator"] != scene.config["aggregator"] or model.config.mixer.kind != "ttt":
         raise UsageError(f"{path}: the scene was made by a different model than {args.checkpoint or 'the demo'}")
-    _size(args.size)
+    _size(args.size), _fps(args.fps)
     images, frames = load_images(args.images, mode=args.mode, fps=args.fps, target=args.size)
     if tuple(images.shape[-2:]) != tuple(scene.image_size):
         raise UsageError(f"query images preprocess to {images.shape[-2]}×{images.shape[-1]} but the scene was "

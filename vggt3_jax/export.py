@@ -11,21 +11,32 @@ import os
 import cv2
 import numpy as np
 
-from .atomic import staged_dir, write_json  # noqa: F401  (write_json: the exports' JSON writer)
+from .atomic import replaced_dir, staged_dir, write_json  # noqa: F401  (the exports' writers)
 
 staged_output = staged_dir  # the folder writer of every export
 
 
-def check_writable(out_dir: str):
-    """Fail before any work if `out_dir` cannot be created or written."""
+def check_writable(out_dir: str, overwrite: bool | None = None):
+    """Fail before any work if `out_dir` cannot become the output folder.
+
+    overwrite=False (the reconstruct command): an existing non-empty folder is refused; True: it will be
+    replaced whole; None: files are added to an existing folder (localize, evaluate).
+    """
     from .data.images import InputError
 
     out_dir = os.path.abspath(out_dir)
+    if os.path.isfile(out_dir):
+        raise InputError(f"{out_dir}: is an existing file; expected a folder for the outputs")
     probe = out_dir
     while not os.path.exists(probe):
         probe = os.path.dirname(probe)
-    if not os.path.isdir(probe) or not os.access(probe, os.W_OK | os.X_OK):
+    if not os.path.isdir(probe):
+        raise InputError(f"{out_dir}: {probe} is a file, so no output folder can be made there")
+    if not os.access(probe, os.W_OK | os.X_OK):
         raise InputError(f"{out_dir}: output folder is not writable; expected a folder you can write to")
+    if overwrite is False and probe == out_dir and os.listdir(out_dir):
+        raise InputError(f"{out_dir}: the output folder is not empty ({len(os.listdir(out_dir))} entries); pass "
+                         "--overwrite (overwrite=True) to replace it, or name a new folder")
 
 
 def write_ply(path: str, xyz: np.ndarray, rgb: np.ndarray):

@@ -97,11 +97,15 @@ class Reconstruction:
         return export.write_colmap(folder, self.names, [fr.orig_hw for fr in self.frames], self.intrinsic_original,
                                    self.extrinsic, xyz, rgb, uv, idx[:, 0])
 
-    def save(self, out_dir: str, conf_percentile: float = 50.0, source: str = "depth") -> dict:
+    def save(self, out_dir: str, conf_percentile: float = 50.0, source: str = "depth",
+             overwrite: bool = False) -> dict:
         """All outputs into `out_dir`, written atomically: predictions.npz, points.ply, scene.glb,
-        sparse/ (COLMAP), depth/ (16-bit PNG + preview), cameras.json and scene.npz (TTT models)."""
-        export.check_writable(out_dir)
-        with export.staged_output(out_dir) as tmp:
+        sparse/ (COLMAP), depth/ (16-bit PNG + preview), cameras.json and scene.npz (TTT models).
+
+        A non-empty `out_dir` is refused unless overwrite, which replaces it whole (never a mix of two
+        runs' files; the old folder stays until the new one is complete)."""
+        export.check_writable(out_dir, overwrite)
+        with export.replaced_dir(out_dir, overwrite=True) as tmp:
             p = self.predictions
             np.savez(os.path.join(tmp, "predictions.npz"), **{k: p[k] for k in NPZ_KEYS if k in p})
             xyz, rgb = self.points(conf_percentile, source)

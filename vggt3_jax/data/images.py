@@ -8,6 +8,7 @@ COLMAP) can be given at the original resolution.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import warnings
 
@@ -35,10 +36,31 @@ class Frame:
     scale_xy: tuple[float, float]  # original pixels per model-input pixel
 
 
+_MAGIC = {".jpg": (b"\xff\xd8\xff", "JPEG"), ".jpeg": (b"\xff\xd8\xff", "JPEG"), ".png": (b"\x89PNG\r\n\x1a\n", "PNG")}
+
+
+def _what(head: bytes) -> str:
+    """A few words on what a file that is not the image its name says actually holds."""
+    if not head:
+        return "an empty file"
+    for magic, kind in ((b"\xff\xd8\xff", "a JPEG"), (b"\x89PNG", "a PNG"), (b"GIF8", "a GIF"), (b"%PDF", "a PDF"),
+                        (b"PK\x03\x04", "a zip archive"), (b"RIFF", "a RIFF (WebP/AVI) file")):
+        if head.startswith(magic):
+            return kind + " file"
+    if all(32 <= c < 127 or c in (9, 10, 13) for c in head[:64]):
+        return "text"
+    return "unrecognised binary data"
+
+
 def _check_complete(path: str):
-    """JPEG and PNG files carry an end marker; a truncated file lacks it (OpenCV would decode a part)."""
+    """The file is what its name says (magic bytes), and complete: JPEG and PNG carry an end marker that a
+    truncated file lacks (OpenCV would decode a part)."""
     ext = os.path.splitext(path)[1].lower()
     with open(path, "rb") as f:
+        head = f.read(16)
+        magic, kind = _MAGIC.get(ext, (None, None))
+        if magic is not None and not head.startswith(magic):
+            raise InputError(f"{path}: not a {kind} file (it holds {_what(head)}); expected a {kind} image")
         f.seek(0, 2)
         size = f.tell()
         f.seek(max(0, size - 32))
@@ -102,8 +124,8 @@ def list_inputs(paths) -> tuple[list[str], list[str]]:
                 full = os.path.join(p, e)
                 if os.path.isfile(full) and e.lower().endswith(IMAGE_EXTS + VIDEO_EXTS):
                     files.append(full)
-                elif os.path.isfile(full):
-                    skipped.append(full)
+                else:  # other files, and subfolders (folders are not read recursively)
+                    skipped.append(full + (os.sep if os.path.isdir(full) else ""))
         elif os.path.isfile(p):
             if not p.lower().endswith(IMAGE_EXTS + VIDEO_EXTS):
                 raise InputError(f"{p}: not an image or video file; expected one of "
@@ -116,25 +138,37 @@ def list_inputs(paths) -> tuple[list[str], list[str]]:
         raise InputError(f"{where}: no images found; expected files ending in {', '.join(IMAGE_EXTS)} "
                          f"or a video ({', '.join(VIDEO_EXTS)})")
     if skipped:
-        warnings.warn(f"skipping {len(skipped)} file(s) that are not images: {', '.join(skipped)}", stacklevel=2)
+        subdirs = [x for x in skipped if x.endswith(os.sep)]
+        others = [x for x in skipped if not x.endswith(os.sep)]
+        if others:
+            warnings.warn(f"skipping {len(others)} file(s) that are not images: {', '.join(others)}", stacklevel=2)
+        if subdirs:
+            warnings.warn(f"skipping {len(subdirs)} subfolder(s) (folders are not read recursively; name them "
+                          f"as inputs to include them): {', '.join(subdirs)}", stacklevel=2)
     return files, skipped
 
 
 def read_video(path: str, fps: float = 1.0) -> list[tuple[str, np.ndarray]]:
-    """Frames sampled at `fps` frames per second of video time: [(name, RGB float32)]."""
+    """Frames sampled at `fps` frames per second of video time: [(name, RGB float32)].
+
+    By timestamp: the first frame of every 1/fps interval, so a 5 fps video gives 2 frames per second
+    for fps=2 (not every 2nd or 3rd frame), and every frame when fps ≥ the video's rate."""
+    if not (isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0):
+        raise ValueError(f"fps must be a positive number of frames per second, got {fps!r}")
     cap = cv2.VideoCapture(path)
     if not cap.isOpened():
         raise InputError(f"{path}: not a readable video; expected a video OpenCV can decode")
     video_fps = cap.get(cv2.CAP_PROP_FPS) or 30.0
-    step = max(1, int(round(video_fps / fps)))
-    frames, i = [], 0
+    frames, i, last = [], 0, -1
     stem = os.path.splitext(os.path.basename(path))[0]
     while True:
         ok, bgr = cap.read()
         if not ok:
             break
-        if i % step == 0:
+        bucket = math.floor(i / video_fps * fps + 1e-9)  # the 1/fps interval frame i's timestamp falls in
+        if bucket > last:
             frames.append((f"{stem}_{i:06d}.png", _to_unit(bgr[..., ::-1].copy())))
+            last = bucket
         i += 1
     cap.release()
     if not frames:

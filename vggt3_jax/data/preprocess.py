@@ -107,4 +107,35 @@ def load_images(paths, mode: str = "crop", fps: float = 1.0, target: int = TARGE
                 images.append(img), names.append(name), sources.append(f)
         else:
             images.append(read_image(f)), names.append(os.path.basename(f)), sources.append(f)
-    return stack(images, names, sources, mode, target)
+    return stack(images, unique_names(names, sources), sources, mode, target)
+
+
+def unique_names(names: list[str], sources: list[str]) -> list[str]:
+    """Output names that never collide: a name shared by several inputs (two folders holding img0.jpg)
+    is prefixed by as many of its source's parent folders as tell them apart (fern_images_img0.jpg);
+    the same file given twice gets _2, _3, ...; unique names stay as they are."""
+    out = list(names)
+    groups: dict[str, list[int]] = {}
+    for i, n in enumerate(names):
+        groups.setdefault(n, []).append(i)
+    for name, idx in groups.items():
+        if len(idx) == 1:
+            continue
+        parts = [os.path.normpath(os.path.abspath(sources[i])).split(os.sep)[:-1] for i in idx]
+        cand = [name] * len(idx)  # no folder tells them apart: numbered below
+        for k in range(1, max(map(len, parts))):
+            if len({tuple(p[-k:]) for p in parts}) == len(parts):
+                cand = ["_".join([*p[-k:], name]) for p in parts]
+                break
+        for j, i in enumerate(idx):
+            out[i] = cand[j]
+    taken: set[str] = set()
+    for i, n in enumerate(out):  # what no folder tells apart: the same file twice
+        stem, ext = os.path.splitext(n)
+        k, cand = 1, n
+        while cand in taken:
+            k += 1
+            cand = f"{stem}_{k}{ext}"
+        taken.add(cand)
+        out[i] = cand
+    return out
