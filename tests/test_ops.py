@@ -57,6 +57,12 @@ def test_sdpa_matches_reference_and_entropy_scale():
     assert entropy_scale(1000**2, 1000) == pytest.approx(2.0)
     with pytest.raises(ValueError, match="per_head"):
         sdpa(q, k, v, impl="flash")
+    # on CPU "auto" loops over heads from PER_HEAD_MIN_KEYS keys on (where it is faster), else the library
+    from vggt3_jax.ops.attention import PER_HEAD_MIN_KEYS
+
+    for n, impl in ((7, "library"), (PER_HEAD_MIN_KEYS, "per_head")):
+        q, k, v = (jnp.asarray(RNG.normal(size=(1, n, 2, 8)), jnp.float32) for _ in range(3))
+        np.testing.assert_array_equal(np.asarray(sdpa(q, k, v)), np.asarray(sdpa(q, k, v, impl=impl)))
 
 
 def test_attention_implementations_agree_with_padded_keys(x64):

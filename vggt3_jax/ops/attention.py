@@ -18,25 +18,34 @@ def entropy_scale(num_tokens, ref_tokens: int):
     return jnp.maximum(1.0, jnp.log(num_tokens) / math.log(ref_tokens))
 
 
+# Below this many keys the per-head loop gains nothing on XLA:CPU (64 × 26 tokens: 0.97× the library's
+# time; 8 × 261: 0.53×; 2 × 930: 0.25×) and costs ~20 % more compile time (the tiny test models).
+PER_HEAD_MIN_KEYS = 128
+
+
 def sdpa(q_bnhk, k_bnhk, v_bnhk, *, scale: float | None = None, dtype=None, key_mask=None, impl: str = "auto"):
     """softmax(q kᵀ·scale) v over the token axis n; scale defaults to 1/sqrt(k).
 
     `dtype` (e.g. bfloat16) casts the operands, as PyTorch autocast does for SDPA. `key_mask` [b, m]
     (True = attend) excludes padded keys exactly. `impl`: "library" is `jax.nn.dot_product_attention`
     (the backend may pick a fused kernel: cuDNN on GPU); "per_head" loops over heads (fast on XLA:CPU,
-    where the library call is 3× slower); "auto" takes per_head on CPU, the library elsewhere. All compute
-    the same function; float64 always runs per head (the library's softmax is float32).
+    where the library call is 3× slower); "auto" takes per_head on CPU from PER_HEAD_MIN_KEYS keys on, the
+    library elsewhere. All compute the same function (float64 exactly: the library path then runs the
+    einsum reference, as the library's softmax is float32).
     """
     if dtype is not None:
         q_bnhk, k_bnhk, v_bnhk = (t.astype(dtype) for t in (q_bnhk, k_bnhk, v_bnhk))
     if scale is None:
         scale = 1.0 / math.sqrt(q_bnhk.shape[-1])
     if impl == "auto":
-        impl = "per_head" if jax.default_backend() == "cpu" else "library"
-    if impl == "per_head" or q_bnhk.dtype == jnp.float64:
+        big = k_bnhk.shape[1] >= PER_HEAD_MIN_KEYS
+        impl = "per_head" if jax.default_backend() == "cpu" and big else "library"
+    if impl == "per_head":
         return attention_per_head(q_bnhk, k_bnhk, v_bnhk, scale=scale, key_mask=key_mask)
     if impl != "library":
         raise ValueError(f"attention impl {impl!r}: expected auto, library or per_head")
+    if q_bnhk.dtype == jnp.float64:  # the library's softmax runs in float32; keep float64 runs exact
+        return attention_reference(q_bnhk, k_bnhk, v_bnhk, scale=scale, key_mask=key_mask)
     mask = None if key_mask is None else key_mask.astype(bool)[:, None, None, :]
     return jax.nn.dot_product_attention(q_bnhk, k_bnhk, v_bnhk, scale=scale, mask=mask)
 
