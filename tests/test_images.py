@@ -123,12 +123,17 @@ def test_mixed_sizes_pad_white_and_intrinsics_map_back(tmp_path):
     np.testing.assert_allclose(k0[0, 0], 50 * 400 / 70)
 
 
-def test_video_frames_are_sampled(tmp_path):
-    path = str(tmp_path / "v.avi")
-    writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (32, 24))
-    for i in range(30):
-        writer.write(np.full((24, 32, 3), i * 8, np.uint8))
+def _video(path, fps: float, frames: int) -> str:
+    """An MJPG video of `frames` flat frames of rising brightness."""
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (32, 24))
+    for i in range(frames):
+        writer.write(np.full((24, 32, 3), i * 200 // frames, np.uint8))
     writer.release()
+    return str(path)
+
+
+def test_video_frames_are_sampled(tmp_path):
+    path = _video(tmp_path / "v.avi", fps=10.0, frames=30)
     images, frames = load_images(path, fps=2.0, target=28)
     assert len(frames) == 6 and frames[1].name == "v_000005.png"  # every 5th frame of a 10 fps video
     (tmp_path / "bad.mp4").write_bytes(b"\0" * 100)
@@ -139,11 +144,7 @@ def test_video_frames_are_sampled(tmp_path):
 def test_video_is_sampled_by_timestamp(tmp_path):
     """fps=2 of a 5 fps video is 2 frames per second (the first of every half second), not every 2nd
     frame (2.5 per second); fps must be positive."""
-    path = str(tmp_path / "v.avi")
-    writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), 5.0, (32, 24))
-    for i in range(10):
-        writer.write(np.full((24, 32, 3), i * 20, np.uint8))
-    writer.release()
+    path = _video(tmp_path / "v.avi", fps=5.0, frames=10)
     _, frames = load_images(path, fps=2.0, target=28)
     assert [f.name for f in frames] == [f"v_{i:06d}.png" for i in (0, 3, 5, 8)]
     assert len(load_images(path, fps=30.0, target=28)[1]) == 10  # faster than the video: every frame
