@@ -63,11 +63,11 @@ def test_vggt_1b_full_size_mapping_without_weights():
     abstract = _abstract(vggt3_jax.preset("vggt_1b"))
     entries = mapping(abstract)
     report = check(entries, _nnx_shapes(abstract), shapes)
-    assert len(entries) == 1403
+    assert len(entries) == 1797  # every key, the 394 of the track head included
     assert not report["missing"] and not report["unmapped"] and not report["misshaped"], report
-    assert len(report["skipped"]) == 394 and all(k.startswith("track_head.") for k in report["skipped"])
+    assert not report["skipped"]
     n_params = sum(int(np.prod(s)) for s in _nnx_shapes(abstract).values())
-    assert n_params == 1_256_537_516 - 65_941_396  # official total minus the track head
+    assert n_params == 1_256_537_516  # the official total
 
 
 def _tampered(shapes):

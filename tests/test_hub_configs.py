@@ -40,8 +40,10 @@ def test_vggt_1b_config_is_the_vggt_1b_architecture():
     cfg, why = from_hub_config(_hub("VGGT-1B"))
     assert why is None and cfg.mixer.kind == "softmax"
     shapes = {k: v for k, v in _spec_shapes("vggt_1b_keys.tsv").items()}
-    assert matches(cfg, shapes)  # the track head's keys are skipped by prefix
+    assert cfg.track_head is not None and matches(cfg, shapes)  # all 1,797 keys, the track head's included
     assert from_hub_config({**_hub("VGGT-1B"), "enable_point": False})[0].point_head is None
+    no_track = from_hub_config({**_hub("VGGT-1B"), "enable_track": False})[0]
+    assert no_track.track_head is None and not matches(no_track, shapes)
 
 
 @pytest.mark.parametrize("hub,why", [

@@ -75,6 +75,38 @@ class DPTHeadConfig:
     intermediate_layer_idx: tuple[int, ...] = (4, 11, 17, 23)
     pos_embed: bool = True
     pos_embed_float32: bool = True  # official VGGT rounds the uv embedding to float32; VGG-T³ does not
+    feature_only: bool = False  # the track head's feature extractor: features out, no output_conv2
+    down_ratio: int = 1  # output at (H, W) / down_ratio
+
+
+@dataclass(frozen=True)
+class TrackHeadConfig:
+    """VGGT's TrackHead: a feature-only DPT (H/2 × W/2) and the iterative BaseTrackerPredictor."""
+
+    dim_in: int = 2048
+    patch_size: int = 14
+    features: int = 128  # feature-map channels = the tracker's latent_dim
+    iters: int = 4
+    predict_conf: bool = True
+    stride: int = 2  # = the feature extractor's down_ratio
+    corr_levels: int = 7
+    corr_radius: int = 4
+    hidden_size: int = 384
+    depth: int = 6  # tracker blocks (time and space)
+    num_heads: int = 8
+    mlp_ratio: float = 4.0
+    num_virtual_tracks: int = 64
+    max_scale: int = 518
+    out_channels: tuple[int, ...] = (256, 512, 1024, 1024)
+    intermediate_layer_idx: tuple[int, ...] = (4, 11, 17, 23)
+    # the official tracker samples its 2-D sincos table in float32 even in a float64 run; kept for parity
+    pos_embed_float32: bool = True
+
+    @property
+    def feature_extractor(self) -> DPTHeadConfig:
+        return DPTHeadConfig(dim_in=self.dim_in, patch_size=self.patch_size, features=self.features,
+                             out_channels=self.out_channels, intermediate_layer_idx=self.intermediate_layer_idx,
+                             pos_embed=False, feature_only=True, down_ratio=self.stride)
 
 
 @dataclass(frozen=True)
@@ -104,6 +136,7 @@ class ModelConfig:
     depth_head: DPTHeadConfig | None = field(default_factory=DPTHeadConfig)
     point_head: DPTHeadConfig | None = field(
         default_factory=lambda: DPTHeadConfig(output_dim=4, activation="inv_log"))
+    track_head: TrackHeadConfig | None = None  # VGGT-1B has one; VGG-T³ checkpoints do not
     mixer: MixerConfig = field(default_factory=MixerConfig)
     dtype: str = "float32"  # compute dtype of the trunk: float32 | bfloat16 | float64
 
@@ -114,7 +147,7 @@ class ModelConfig:
             raise ValueError(f"mixer.kind must be one of {MIXERS}, got {self.mixer.kind!r}")
         if self.dino.embed_dim != self.aggregator.embed_dim:
             raise ValueError("dino.embed_dim must equal aggregator.embed_dim")
-        for head in (self.depth_head, self.point_head):
+        for head in (self.depth_head, self.point_head, self.track_head):
             if head and max(head.intermediate_layer_idx) >= self.aggregator.depth:
                 raise ValueError(f"intermediate_layer_idx {head.intermediate_layer_idx} exceeds depth "
                                  f"{self.aggregator.depth}")
@@ -133,7 +166,7 @@ class ModelConfig:
     def kept_layers(self) -> tuple[int, ...]:
         """Aggregator layers any head reads (the camera head reads the last one)."""
         keep = {self.aggregator.depth - 1} if self.camera_head else set()
-        for head in (self.depth_head, self.point_head):
+        for head in (self.depth_head, self.point_head, self.track_head):
             if head:
                 keep.update(head.intermediate_layer_idx)
         return tuple(sorted(keep))
@@ -147,7 +180,8 @@ class ModelConfig:
     @classmethod
     def from_dict(cls, d: dict) -> ModelConfig:
         subs = {"dino": DinoConfig, "aggregator": AggregatorConfig, "camera_head": CameraHeadConfig,
-                "depth_head": DPTHeadConfig, "point_head": DPTHeadConfig, "mixer": MixerConfig}
+                "depth_head": DPTHeadConfig, "point_head": DPTHeadConfig, "mixer": MixerConfig,
+                "track_head": TrackHeadConfig}
         kw = {}
         for k, v in d.items():
             if k in subs and v is not None:

@@ -24,12 +24,13 @@ TRAINABLE = re.compile(r"^aggregator/global_blocks/\d+/attn/(qkv|proj|lr_fc|shor
 
 
 def ttt_config(vggt: ModelConfig, mixer: MixerConfig | None = None) -> ModelConfig:
-    """The VGG-T³ counterpart of a VGGT config (same sizes, TTT global mixer)."""
+    """The VGG-T³ counterpart of a VGGT config (same sizes, TTT global mixer, no track head: the official
+    VGG-T³ is built with use_track_head=False)."""
     dpt = {k: dataclasses.replace(getattr(vggt, k), pos_embed_float32=False)
            for k in ("depth_head", "point_head") if getattr(vggt, k) is not None}
     name = vggt.name.replace("vggt_", "vggt3_") if vggt.name.startswith("vggt_") else f"{vggt.name}_ttt"
     return vggt.replace(name=name, dino=dataclasses.replace(vggt.dino, has_mask_token=False),
-                        mixer=mixer or MixerConfig(kind="ttt"), **dpt)
+                        mixer=mixer or MixerConfig(kind="ttt"), track_head=None, **dpt)
 
 
 def _path(p) -> str:

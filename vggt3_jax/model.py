@@ -71,7 +71,7 @@ class Model:
         return Model(nnx.merge(graphdef, state))
 
     def __call__(self, images, *, ttt_steps: int | str = INFER_TTT_STEPS, frames_chunk: int = FRAMES_CHUNK,
-                 view_mask=None, mesh=None, stream_chunk: int | str | None = None) -> dict:
+                 view_mask=None, mesh=None, stream_chunk: int | str | None = None, query_points=None) -> dict:
         """images [S,3,H,W] or [B,S,3,H,W], float in [0, 1], H and W multiples of the patch size.
 
         ttt_steps (TTT mixers only): inner steps, 1 | 2 (the official inference setting) | "auto"
@@ -82,11 +82,14 @@ class Model:
         stream_chunk: stream the views through the device(s) in minibatches of this many views per
         device (TTT models): device memory is set by the minibatch, not by S; outputs are numpy.
         "auto" picks the largest minibatch that fits the device's free memory (in memory if all fits).
+        query_points [N,2] or [B,N,2] (models with a track head): pixel (x, y) points in view 0 to track
+        through every view.
         Returns the official keys: pose_enc [B,S,9], pose_enc_list (4 × [B,S,9]), depth [B,S,H,W,1],
-        depth_conf [B,S,H,W], world_points [B,S,H,W,3], world_points_conf [B,S,H,W], images.
+        depth_conf [B,S,H,W], world_points [B,S,H,W,3], world_points_conf [B,S,H,W], images; with
+        query_points also track [B,S,N,2] (pixels), track_list (each iteration), vis and conf [B,S,N].
         """
         preds, _ = runtime.run(self, "predict", images, ttt_steps=ttt_steps, frames_chunk=frames_chunk,
-                               view_mask=view_mask, mesh=mesh, stream_chunk=stream_chunk)
+                               view_mask=view_mask, mesh=mesh, stream_chunk=stream_chunk, query_points=query_points)
         return preds
 
     def map(self, images, *, ttt_steps: int | str = INFER_TTT_STEPS, frames_chunk: int = FRAMES_CHUNK, mesh=None,

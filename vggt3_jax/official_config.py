@@ -4,7 +4,16 @@ from __future__ import annotations
 
 import dataclasses
 
-from .config import AggregatorConfig, CameraHeadConfig, DinoConfig, DPTHeadConfig, MixerConfig, ModelConfig, preset
+from .config import (
+    AggregatorConfig,
+    CameraHeadConfig,
+    DinoConfig,
+    DPTHeadConfig,
+    MixerConfig,
+    ModelConfig,
+    TrackHeadConfig,
+    preset,
+)
 
 _DEFAULT_LAYERS = (4, 11, 17, 23)
 
@@ -90,7 +99,14 @@ def from_hub_config(d: dict) -> tuple[ModelConfig | None, str | None]:
     if depth != base.aggregator.depth or max(layers) >= depth:
         return None, f"depth={depth}, intermediate_layer_idx={list(layers)} is not a known layout"
     heads = {"camera_head": d.get("enable_camera", True), "depth_head": d.get("enable_depth", True),
-             "point_head": d.get("enable_point", d.get("use_point_head", True))}
-    kw = {h: (dataclasses.replace(getattr(base, h), intermediate_layer_idx=layers) if h != "camera_head"
-              else getattr(base, h)) if on else None for h, on in heads.items()}
+             "point_head": d.get("enable_point", d.get("use_point_head", True)),
+             "track_head": d.get("enable_track", d.get("use_track_head", kind != "FastWeightAttention"))}
+    kw = {h: (dataclasses.replace(base_head(base, h), intermediate_layer_idx=layers) if h != "camera_head"
+              else base.camera_head) if on else None for h, on in heads.items()}
     return base.replace(mixer=mixer, **kw), None
+
+
+def base_head(base: ModelConfig, name: str):
+    """The preset's head config, or VGGT-1B's default for a head the preset does not have (a track head)."""
+    head = getattr(base, name)
+    return head if head is not None else TrackHeadConfig()

@@ -34,12 +34,14 @@ MODES = ("predict", "map", "query")
 @dataclasses.dataclass(frozen=True)
 class Inputs:
     """What a forward reads: images [b, s, 3, H, W] in [0, 1], view_mask [b, s] (1 real, 0 padding),
-    and for queries the scene's per-layer fast weights and mapping camera tokens [b, s_map, 2C]."""
+    for queries the scene's per-layer fast weights and mapping camera tokens [b, s_map, 2C], and for
+    tracks the query points [b, n, 2] (pixels of view 0)."""
 
     images: jax.Array
     view_mask: jax.Array
     fast_weights: object = None
     map_cam_tokens: object = None
+    query_points: object = None
 
 
 def forward(module, mode: str, inp: Inputs, opts: RunOptions):
@@ -65,6 +67,11 @@ def forward(module, mode: str, inp: Inputs, opts: RunOptions):
             layers, weights = agg(inp.images, opts, inp.view_mask)
             preds = module.heads(layers, hw, opts, view_mask=inp.view_mask)
             extras = {"fast_weights": weights, "cam_tokens": layers[last][:, :, 0]} if mode == "map" else {}
+            if inp.query_points is not None:
+                preds.update(module.track(layers, hw, inp.query_points, opts, inp.view_mask))
+                fmaps = preds.pop("track_feature_maps")
+                if opts.internals:
+                    extras["track_feature_maps"] = fmaps
     if opts.internals:
         extras["layers"] = layers
     return preds, extras
@@ -116,8 +123,26 @@ class Prepared:
         return self.images.shape[1]
 
 
+def validate_query_points(query_points, batch: int, hw: tuple[int, int]):
+    """[N, 2] or [B, N, 2] pixel (x, y) points of view 0 -> [batch, N, 2] host array (float64 kept
+    under 64-bit JAX, else float32)."""
+    q = np.asarray(query_points)
+    if q.ndim == 2:
+        q = np.broadcast_to(q[None], (batch, *q.shape))
+    if q.ndim != 3 or q.shape[-1] != 2 or q.shape[0] != batch or q.shape[1] < 1:
+        raise ValueError(f"query_points must be [N, 2] or [B={batch}, N, 2] pixel (x, y) coordinates in view 0; "
+                         f"got shape {np.shape(query_points)}")
+    if not np.issubdtype(q.dtype, np.number) or not np.isfinite(q).all():
+        raise ValueError("query_points must be finite numbers (pixel x, y in view 0)")
+    h, w = hw
+    if (q < -0.5).any() or (q[..., 0] > w - 0.5).any() or (q[..., 1] > h - 0.5).any():
+        raise ValueError(f"query_points must lie in the {w}×{h} model image (x in [0, {w - 1}], y in [0, {h - 1}])")
+    keep64 = q.dtype == np.float64 and jax.config.jax_enable_x64
+    return q.astype(np.float64 if keep64 else np.float32)
+
+
 def prepare(model, mode: str, images, *, view_mask=None, mesh=None, stream_chunk=None, ttt_steps=INFER_TTT_STEPS,
-            frames_chunk: int = FRAMES_CHUNK, scene=None, internals: bool = False) -> Prepared:
+            frames_chunk: int = FRAMES_CHUNK, scene=None, internals: bool = False, query_points=None) -> Prepared:
     """Validated, padded inputs and the run options of one call."""
     cfg = model.config
     if mode not in MODES:
@@ -141,9 +166,21 @@ def prepare(model, mode: str, images, *, view_mask=None, mesh=None, stream_chunk
     opts = RunOptions(ttt_steps=resolve_steps(ttt_steps, s), frames_chunk=frames_chunk, internals=internals,
                       layout=parallel.Layout() if mesh is not None else None)
     inp = Inputs(padded, mask)
+    if query_points is not None:
+        inp = dataclasses.replace(inp, query_points=_track_inputs(model, mode, stream_chunk, query_points, images))
     if mode == "query":
         inp = _query_inputs(model, scene, inp)
     return Prepared(inp, images, opts)
+
+
+def _track_inputs(model, mode: str, stream_chunk, query_points, images):
+    if model.config.track_head is None:
+        raise ValueError(f"model {model.config.name!r} has no track head (VGG-T³ checkpoints have none; "
+                         "VGGT-1B's has one): query_points need a model with a track head")
+    if mode != "predict" or stream_chunk is not None:
+        raise ValueError("query_points (tracks) are predicted in memory or on a mesh: the tracker attends over "
+                         "all views' feature maps at once, so it cannot stream, map or query")
+    return validate_query_points(query_points, images.shape[0], images.shape[-2:])
 
 
 def _query_inputs(model, scene, inp: Inputs) -> Inputs:
@@ -162,9 +199,10 @@ def place(inp: Inputs, mesh) -> Inputs:
     views = NamedSharding(mesh, P("data", "views"))
     rep = NamedSharding(mesh, P())
     put = parallel.global_array  # one explicit transfer; per-process shards on multi-host meshes
+    maybe = lambda a: None if a is None else put(a, rep)  # noqa: E731
     return Inputs(put(inp.images, views), put(inp.view_mask, views),
-                  jax.tree.map(lambda a: put(a, rep), inp.fast_weights),
-                  None if inp.map_cam_tokens is None else put(inp.map_cam_tokens, rep))
+                  jax.tree.map(lambda a: put(a, rep), inp.fast_weights), maybe(inp.map_cam_tokens),
+                  maybe(inp.query_points))
 
 
 def mesh_scope(mesh):
@@ -180,6 +218,8 @@ def run(model, mode: str, images, *, mesh=None, stream_chunk=None, stats: dict |
     step run, and `stream_chunk`, the minibatch used.
     """
     memory_budget = kw.pop("memory_budget", None)
+    if stream_chunk == "auto" and kw.get("query_points") is not None:
+        _track_inputs(model, mode, stream_chunk, kw["query_points"], validate_images(images, model.config.patch_size))
     if stream_chunk == "auto":
         from .budget import choose_chunk
 
@@ -220,7 +260,8 @@ def lower(model, mode: str, images, *, mesh=None, **kw):
             shard = lambda a, sh: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=sh)  # noqa: E731
             inputs = Inputs(shard(inputs.images, views), shard(inputs.view_mask, views),
                             jax.tree.map(lambda a: shard(a, rep), inputs.fast_weights),
-                            None if inputs.map_cam_tokens is None else shard(inputs.map_cam_tokens, rep))
+                            None if inputs.map_cam_tokens is None else shard(inputs.map_cam_tokens, rep),
+                            None if inputs.query_points is None else shard(inputs.query_points, rep))
     else:
         inputs = place(prep.inputs, mesh)
     with mesh_scope(mesh):

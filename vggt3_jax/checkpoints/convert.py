@@ -14,7 +14,7 @@ from flax import nnx
 
 from ..nn.layers import ConvTranspose
 
-SKIPPED_PREFIXES = ("track_head.",)  # out of scope: reported as skipped, by prefix
+SKIPPED_PREFIXES: tuple[str, ...] = ()  # every official key maps (the track head included)
 # The official ShortConv registers one conv under two names (`self.conf = self.conv.to(...)`), so its
 # state dict lists the tensor twice; load_state_dict keeps the later key, `conf`, and so do we.
 ALIAS_SUFFIXES = ((".short_conv_qkv.2.conf.weight", ".short_conv_qkv.2.conv.weight"),)

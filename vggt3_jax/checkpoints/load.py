@@ -24,7 +24,7 @@ from .convert import CheckpointMismatchError, check, convert, mapping
 from .readers import hub_config, read_state_dict
 
 log = logging.getLogger("vggt3_jax")
-AUTO_PRESETS = ("vggt_1b", "vggt3_1b", "tiny", "tiny_ttt")  # tried in order when the weights decide
+AUTO_PRESETS = ("vggt_1b", "vggt3_1b", "tiny", "tiny_ttt", "tiny_track")  # tried in order when the weights decide
 DEMO_MODEL = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "demo", "model")
 SHORT_NAMES = {"demo": DEMO_MODEL}  # names that mean a bundled model when no such path exists
 
@@ -55,7 +55,8 @@ def _variant_for_keys(cfg: ModelConfig, shapes: dict) -> ModelConfig:
     """cfg with the heads and global mixer the checkpoint's keys say it has."""
     from ..linearization import ttt_config
 
-    has = {h: any(k.startswith(h + ".") for k in shapes) for h in ("camera_head", "depth_head", "point_head")}
+    heads = ("camera_head", "depth_head", "point_head", "track_head")
+    has = {h: any(k.startswith(h + ".") for k in shapes) for h in heads}
     if any(k.endswith("global_blocks.0.attn.w0") for k in shapes) and cfg.mixer.kind != "ttt":
         cfg = ttt_config(cfg)
     return cfg.replace(**{h: None for h, present in has.items() if not present})
@@ -95,7 +96,7 @@ def _config_for(path: str, config: Any, state_dict) -> ModelConfig:
 
 
 def _describe(cfg: ModelConfig) -> str:
-    heads = [h for h in ("camera", "depth", "point") if getattr(cfg, f"{h}_head")]
+    heads = [h for h in ("camera", "depth", "point", "track") if getattr(cfg, f"{h}_head")]
     return f"{cfg.mixer.kind} global attention, depth {cfg.aggregator.depth}, heads {'+'.join(heads) or 'none'}"
 
 

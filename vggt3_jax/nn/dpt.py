@@ -52,6 +52,9 @@ class Scratch(nnx.Module):
         self.refinenet2 = FeatureFusionBlock(f, prec, rngs)
         self.refinenet3 = FeatureFusionBlock(f, prec, rngs)
         self.refinenet4 = FeatureFusionBlock(f, prec, rngs, has_residual=False)
+        if cfg.feature_only:  # the track head's extractor: features -> features, nothing after
+            self.output_conv1 = conv(f, f, 3, prec, rngs, pad=1)
+            return
         self.output_conv1 = conv(f, f // 2, 3, prec, rngs, pad=1)
         self.output_conv2 = nnx.Dict({"0": conv(f // 2, 32, 3, prec, rngs, pad=1),  # "1" is the ReLU
                                       "2": conv(32, cfg.output_dim, 1, prec, rngs)})
@@ -87,7 +90,8 @@ class DPTHead(nnx.Module):
         return x_nhwc + jnp.asarray(emb, x_nhwc.dtype)
 
     def frames(self, layers_nqc: list, hw: tuple[int, int]):
-        """Patch tokens of the four levels, each [n, h·w, C], for n frames -> (pred [n,H,W,d], conf [n,H,W])."""
+        """Patch tokens of the four levels, each [n, h·w, C], for n frames -> (pred [n,H,W,d], conf [n,H,W]),
+        or (feature_only) the feature maps [n, H/r, W/r, features] for down_ratio r."""
         H, W = hw
         ph, pw = H // self.cfg.patch_size, W // self.cfg.patch_size
         feats = []
@@ -97,19 +101,21 @@ class DPTHead(nnx.Module):
             if k != 2:
                 x = self.resize_layers[str(k)](x)
             feats.append(x)
-        out = resize_bilinear_align_corners(self.scratch.fuse(*feats), (ph * self.cfg.patch_size,
-                                                                          pw * self.cfg.patch_size))
+        r, p = self.cfg.down_ratio, self.cfg.patch_size
+        out = resize_bilinear_align_corners(self.scratch.fuse(*feats), (int(ph * p / r), int(pw * p / r)))
         out = self._pos_embed(out, W / H)
+        if self.cfg.feature_only:
+            return out
         out = self.scratch.output_conv2["2"](jax.nn.relu(self.scratch.output_conv2["0"](out)))
         return activate_head(out, self.cfg.activation, self.cfg.conf_activation)
 
     def __call__(self, layers: dict, hw: tuple[int, int], patch_start_idx: int, frames_chunk: int = 8):
-        """Aggregated layers {i: [b, s, P, 2C]} -> (pred [b, s, H, W, d], conf [b, s, H, W])."""
+        """Aggregated layers {i: [b, s, P, 2C]} -> (pred [b, s, H, W, d], conf [b, s, H, W]), or the
+        feature maps [b, s, H/r, W/r, features] of a feature_only head."""
         xs = [layers[i][:, :, patch_start_idx:] for i in self.cfg.intermediate_layer_idx]
         b, s = xs[0].shape[:2]
         flat = [x.reshape(b * s, *x.shape[2:]) for x in xs]
         # frames are independent: map over chunks of frames to bound activation memory
-        pred, conf = jax.lax.map(lambda t: self.frames([v[None] for v in t], hw),
-                                 flat, batch_size=min(frames_chunk, b * s))
-        pred, conf = pred[:, 0], conf[:, 0]
-        return pred.reshape(b, s, *pred.shape[1:]), conf.reshape(b, s, *conf.shape[1:])
+        outs = jax.lax.map(lambda t: self.frames([v[None] for v in t], hw),
+                           flat, batch_size=min(frames_chunk, b * s))
+        return jax.tree.map(lambda o: o[:, 0].reshape(b, s, *o.shape[2:]), outs)

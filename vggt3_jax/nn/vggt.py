@@ -11,6 +11,7 @@ from .aggregator import Aggregator
 from .camera_head import CameraHead
 from .dpt import DPTHead
 from .layers import KeyStream, Precision
+from .track_head import TrackHead
 
 
 class VGGT(nnx.Module):
@@ -26,6 +27,8 @@ class VGGT(nnx.Module):
             self.depth_head = DPTHead(cfg.depth_head, heads, rngs)
         if cfg.point_head:
             self.point_head = DPTHead(cfg.point_head, heads, rngs)
+        if cfg.track_head:
+            self.track_head = TrackHead(cfg.track_head, heads, rngs)
 
     def heads(self, layers: dict, hw: tuple[int, int], opts: RunOptions, cam_tokens=None, view_mask=None) -> dict:
         """Predictions from the kept aggregator layers; `cam_tokens` overrides the camera head's input."""
@@ -51,6 +54,14 @@ class VGGT(nnx.Module):
             if getattr(self.config, name):
                 out.update(zip(keys, _dpt(getattr(self, name), layers, hw, self.aggregator.patch_start_idx, opts)))
         return out
+
+    def track(self, layers: dict, hw: tuple[int, int], query_bn2, opts: RunOptions, view_mask=None) -> dict:
+        """The track head: every view's tracks of query points in view 0 (see TrackHead)."""
+        if not self.config.track_head:
+            raise ValueError(f"model {self.config.name!r} has no track head (VGG-T³ checkpoints have none; "
+                             "VGGT-1B's has one): tracks need a model with track_head")
+        layers = {i: t.astype(self.param_dtype) for i, t in layers.items()}
+        return self.track_head(layers, hw, self.aggregator.patch_start_idx, query_bn2, opts.frames_chunk, view_mask)
 
     @property
     def param_dtype(self):
