@@ -24,6 +24,12 @@ import pytest  # noqa: E402
 from util import assemble_weights  # noqa: E402
 
 
+def pytest_xdist_auto_num_workers(config):
+    """`-n auto` (pyproject addopts): one worker per core, at most 4 — each worker compiles its own
+    programs and holds ~2 GB, so more workers than that only add memory."""
+    return max(1, min(4, os.cpu_count() or 1))
+
+
 @pytest.fixture(autouse=True, scope="module")
 def _release_executables():
     """Drop compiled executables after each test module.

@@ -128,6 +128,9 @@ def _bad_cases(tmp, photos, ckpt):
         ([img, "--fps", "0"], "--fps 0: expected a positive number of frames per second"),
         ([img, "--size", "50"], "--size 50: expected a positive multiple of 14"),
         ([img, "--stream-chunk", "0"], "--stream-chunk 0: expected a positive number of views or 'auto'"),
+        ([img, "--intrinsics", str(tmp / "nope.json")], "nope.json: no such file; expected intrinsics as JSON"),
+        ([img, "--focal-px", "-1"], "--focal-px -1: expected a positive focal length"),
+        ([img, "--focal-px", "500", "--intrinsics", str(tmp / "afile")], "give --intrinsics or --focal-px, not both"),
     ]
 
 
@@ -164,6 +167,28 @@ def test_no_arguments_reconstructs_the_bundled_example(tmp_path, monkeypatch):
     assert cli.main([]) == 0  # python infer.py: demo model, example scene, ./output
     pred = np.load(tmp_path / "output" / "predictions.npz")
     assert pred["depth"].shape == (8, 70, 70, 1) and (tmp_path / "output" / "sparse" / "images.bin").exists()
+
+
+def test_bundle_adjustment_and_known_intrinsics(tmp_path, capsys):
+    """--ba on the bundled example with a known focal length: one report line, bundle_adjustment.json,
+    and the COLMAP cameras carry the known focal length."""
+    import pycolmap
+
+    example = os.path.join(ROOT, "vggt3_jax", "demo", "example")
+    out = tmp_path / "ba"
+    assert cli.main([example, "--checkpoint", "demo", "--ba", "--focal-px", "61.5", "--output", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "bundle adjustment: " in text
+    report = json.loads((out / "bundle_adjustment.json").read_text())
+    assert set(report) >= {"refined", "dropped", "inliers", "tracks", "reproj_before_px", "reproj_after_px"}
+    assert len(report["refined"]) + len(report["dropped"]) == 8
+    cams = pycolmap.Reconstruction(str(out / "sparse")).cameras
+    np.testing.assert_allclose([c.params[0] for c in cams.values()], 61.5, rtol=1e-5)  # fixed in BA
+    out2 = tmp_path / "known"
+    assert cli.main([example, "--checkpoint", "demo", "--focal-px", "61.5", "--output", str(out2)]) == 0
+    assert "known intrinsics replace the predicted ones" in capsys.readouterr().out
+    cams = pycolmap.Reconstruction(str(out2 / "sparse")).cameras
+    np.testing.assert_allclose([c.params[0] for c in cams.values()], 61.5, rtol=1e-5)
 
 
 @pytest.mark.slow

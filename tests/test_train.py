@@ -1,42 +1,25 @@
-"""Training: losses against hand values, loss goes down, frozen parameters stay, exact resume (also
-after a real kill), and a sharded step equals a single-device step."""
+"""Training: losses against hand values, loss goes down, frozen parameters stay, and a sharded step
+equals a single-device step (the end-to-end runs — resume after a kill, the CLI — are test_train_e2e.py)."""
 
 import json
 import os
-import re
-import signal
-import subprocess
-import sys
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from train_util import make_scenes
+from train_util import trainer as _trainer
 
-from vggt3_jax.data.scenes import write_scene
 from vggt3_jax.data.synthetic import make_scene
-from vggt3_jax.parallel import make_mesh, mesh_multiples
+from vggt3_jax.parallel import make_mesh
 from vggt3_jax.train import losses
 from vggt3_jax.train.data import Batches, pick_views
-from vggt3_jax.train.loop import Trainer, init_model
-from vggt3_jax.train.step import TrainConfig
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-CFG = dict(lr=2e-3, warmup=1, trainable="ttt", remat=None)
 
 
 @pytest.fixture(scope="module")
 def scenes(tmp_path_factory):
-    d = tmp_path_factory.mktemp("train_scenes")
-    return [write_scene(str(d / f"s{i}"), make_scene(i, 8, (28, 28))) for i in range(2)]
-
-
-def _trainer(scenes, workdir, steps, save_every=2, mesh=None, seed=0):
-    model = init_model("scratch", "tiny", seed=0)
-    data = Batches(scenes, views=4, batch=2, seed=seed, multiples=mesh_multiples(mesh))
-    return Trainer(model, data, str(workdir),
-                   TrainConfig(steps=steps, **CFG), save_every=save_every, mesh=mesh)
+    return make_scenes(tmp_path_factory.mktemp("train_scenes"))
 
 
 def test_loss_functions_hand_values():
@@ -116,51 +99,6 @@ def test_steps_lower_the_loss_and_leave_frozen_parameters(scenes, tmp_path):
     assert {"camera", "depth_conf", "point_grad", "grad_norm", "update_norm", "param_norm", "lr"} <= set(lines[0])
 
 
-def _losses(path):
-    return {x["step"]: x["total"] for x in map(json.loads, open(path).read().splitlines())}
-
-
-@pytest.mark.slow
-def test_killed_run_resumes_on_the_same_loss_curve(scenes, tmp_path):
-    steps = 10
-    ref = _trainer(scenes, tmp_path / "ref", steps=steps, save_every=1)
-    ref.run(steps, progress=False)
-    ref.close()
-    data_root = os.path.dirname(scenes[0])
-    cmd = [sys.executable, os.path.join(ROOT, "train.py"), "--config", "tiny", "--data", data_root,
-           "--workdir", str(tmp_path / "run"), "--steps", str(steps), "--views", "4", "--batch", "2", "--lr", "2e-3",
-           "--warmup", "1", "--trainable", "ttt", "--remat", "none", "--save-every", "1",
-           "--mesh", "none", "--long-side", "0"]  # the reference's data and device
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    ckpts = tmp_path / "run" / "checkpoints"
-    deadline = time.time() + 900  # a cold compile on a busy 2-core machine can take minutes
-
-    def saved_3():
-        return ckpts.is_dir() and any(p.name.isdigit() and int(p.name) >= 3 for p in ckpts.iterdir())
-
-    while time.time() < deadline and proc.poll() is None and not saved_3():
-        time.sleep(0.2)
-    assert saved_3(), "the first run wrote no checkpoint past step 3 in time"
-    assert proc.poll() is None, "the first run finished before it could be killed: nothing would be resumed"
-    proc.send_signal(signal.SIGKILL)  # killed mid-run, wherever it is
-    proc.wait()
-    done = _losses(tmp_path / "run" / "metrics.jsonl")
-    assert max(done) < steps, "the killed run had already logged every step"
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stderr[-2000:]
-    resumed = int(re.search(r"resuming from step (\d+)", r.stdout).group(1))
-    assert 3 <= resumed < steps, resumed  # really mid-run
-    got, want = _losses(tmp_path / "run" / "metrics.jsonl"), _losses(tmp_path / "ref" / "metrics.jsonl")
-    assert sorted(got) == list(range(1, steps + 1))
-    np.testing.assert_allclose([got[k] for k in sorted(got)], [want[k] for k in sorted(want)], rtol=1e-5)
-    # and the parameters it ends with are the uninterrupted run's
-    final = _trainer(scenes, tmp_path / "run", steps=steps, save_every=1)
-    assert final.restore() and final.step == steps
-    for a, b in zip(jax.tree.leaves(ref.train), jax.tree.leaves(final.train)):
-        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-5, atol=1e-7)
-    final.close()
-
-
 @pytest.mark.slow
 def test_sharded_step_equals_single_device(scenes, tmp_path):
     # no checkpoints here: the checkpoint path is covered by the resume tests
@@ -174,23 +112,6 @@ def test_sharded_step_equals_single_device(scenes, tmp_path):
     # gradient entries shows up as up to ~0.3% of one step's update (lr ~1e-3): bound it at 1%
     for a, b in zip(jax.tree.leaves(single.train), jax.tree.leaves(sharded.train)):
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-5)
-
-
-@pytest.mark.slow
-def test_cli_trains_bf16_with_view_range_adaptive_batch_and_aspect(scenes, tmp_path):
-    from vggt3_jax import load_model
-    from vggt3_jax.train.cli import main
-
-    wd, out = tmp_path / "run", tmp_path / "model"
-    rc = main(["--config", "tiny", "--data", os.path.dirname(scenes[0]), "--workdir", str(wd), "--steps", "2",
-               "--views", "2:4", "--images-per-device", "6", "--long-side", "28", "--aspect", "0.5:2",
-               "--dtype", "bfloat16", "--mesh", "none", "--save-every", "0", "--warmup", "1", "--remat", "none",
-               "--seed", "18", "--export", str(out)])  # seed 18 draws (b 1, s 4, 14×28) twice: one compile
-    assert rc == 0
-    lines = [json.loads(x) for x in (wd / "metrics.jsonl").read_text().splitlines()]
-    assert [x["step"] for x in lines] == [1, 2] and all(np.isfinite(x["total"]) for x in lines)
-    assert all(2 <= x["views"] <= 4 and x["images"] == 6 // x["views"] * x["views"] for x in lines)
-    assert load_model(str(out)).config.mixer.kind == "ttt"  # the export loads as a saved model
 
 
 def test_mesh_flag():

@@ -44,6 +44,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="points from unprojected depth (default) or the point head")
     r.add_argument("--output", default="output", help="output folder (new or empty, unless --overwrite)")
     r.add_argument("--overwrite", action="store_true", help="replace a non-empty --output (atomically)")
+    r.add_argument("--ba", action="store_true", help="refine the cameras by bundle adjustment (pycolmap) on "
+                                                     "features matched across overlapping views")
+    r.add_argument("--intrinsics", help="known intrinsics at the original image size: JSON (3×3 shared, or per "
+                                        "image name) or a COLMAP cameras.txt; fixed in --ba, else they replace "
+                                        "the predicted ones")
+    r.add_argument("--focal-px", type=float, help="known focal length in original pixels (principal point at "
+                                                  "the image centre); like --intrinsics")
     q = sub.add_parser("localize", help="poses of new images in a reconstructed scene")
     q.add_argument("images", nargs="+")
     q.add_argument("--scene", required=True, help="a reconstruction folder (with scene.npz) or a scene .npz")
@@ -113,6 +120,7 @@ def cmd_reconstruct(args) -> int:
     if not 0 <= args.conf_percentile <= 100:
         raise UsageError(f"--conf-percentile {args.conf_percentile}: expected a percentile in [0, 100]")
     export.check_writable(args.output, args.overwrite)
+    _check_camera_args(args)
     steps, mesh, _, _ = parse_steps(args.ttt_steps), parse_mesh(args.mesh), _size(args.size), _fps(args.fps)
     chunk = parse_chunk(args.stream_chunk)
     files, _ = list_inputs(args.inputs)  # bad paths are reported before any model is loaded
@@ -120,11 +128,49 @@ def cmd_reconstruct(args) -> int:
     model = load(args)  # also settles --size
     rec = vggt3_jax.reconstruct(model, files, mode=args.mode, ttt_steps=steps, mesh=mesh,
                                 stream_chunk=chunk, fps=args.fps, size=args.size, progress=True)
+    rec = _cameras(rec, args)
     summary = rec.save(args.output, conf_percentile=args.conf_percentile, source=args.points,
                        overwrite=args.overwrite)
     print(f"reconstructed {summary['views']} views -> {summary['out_dir']}: {summary['points']:,} points kept "
           f"(conf ≥ p{args.conf_percentile:g}), {time.time() - t0:.1f} s, peak host memory {_peak_rss_gib():.2f} GiB")
     return 0
+
+
+def _check_camera_args(args):
+    """--intrinsics / --focal-px problems before any work (the file's content is read once the images are)."""
+    from vggt3_jax.data.images import InputError
+
+    if args.intrinsics and args.focal_px is not None:
+        raise UsageError("give --intrinsics or --focal-px, not both")
+    if args.focal_px is not None and not args.focal_px > 0:
+        raise UsageError(f"--focal-px {args.focal_px:g}: expected a positive focal length in original pixels")
+    if args.intrinsics and not os.path.isfile(args.intrinsics):
+        raise InputError(f"{args.intrinsics}: no such file; expected intrinsics as JSON or a COLMAP cameras.txt")
+
+
+def _known_intrinsics(args, frames):
+    from vggt3_jax.intrinsics import from_focal, read_intrinsics
+
+    if args.intrinsics:
+        return read_intrinsics(args.intrinsics, frames)
+    return from_focal(args.focal_px, frames) if args.focal_px is not None else None
+
+
+def _cameras(rec, args):
+    """--ba and known intrinsics: bundle adjustment (with the intrinsics fixed), or the intrinsics alone."""
+    K = _known_intrinsics(args, rec.frames)
+    if args.ba:
+        if len(rec.frames) < 2:
+            print("bundle adjustment needs at least 2 views: skipped")
+            return rec if K is None else rec.with_intrinsics(K)
+        rec = rec.refine(intrinsics=K)
+        for line in rec.refine_report.lines():
+            print(line)
+    elif K is not None:
+        rec = rec.with_intrinsics(K)
+        print("known intrinsics replace the predicted ones (poses and depth are the model's; --ba refines the "
+              "poses for them)")
+    return rec
 
 
 def cmd_localize(args) -> int:

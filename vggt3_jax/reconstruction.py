@@ -23,6 +23,21 @@ class Reconstruction:
     predictions: dict  # numpy arrays: pose_enc [S,9], depth [S,H,W,1], extrinsic [S,3,4], intrinsic [S,3,3], ...
     frames: list
     scene: object = None  # a localization Scene for TTT models
+    refine_report: object = None  # the RefineReport of bundle adjustment, when `refine` made this one
+
+    def refine(self, **kw) -> Reconstruction:
+        """Bundle-adjusted cameras (pycolmap; `vggt3_jax.refine.refine` has the options, e.g. known
+        `intrinsics=` at the original size); the report is `.refine_report` and is saved with it."""
+        from .refine import refine
+
+        out, report = refine(self, **kw)
+        return dataclasses.replace(out, refine_report=report)
+
+    def with_intrinsics(self, K_orig) -> Reconstruction:
+        """Known intrinsics ([3, 3] or [S, 3, 3], original image size) in place of the predicted ones."""
+        from .refine import with_intrinsics
+
+        return with_intrinsics(self, K_orig)
 
     @property
     def extrinsic(self) -> np.ndarray:
@@ -100,7 +115,8 @@ class Reconstruction:
     def save(self, out_dir: str, conf_percentile: float = 50.0, source: str = "depth",
              overwrite: bool = False) -> dict:
         """All outputs into `out_dir`, written atomically: predictions.npz, points.ply, scene.glb,
-        sparse/ (COLMAP), depth/ (16-bit PNG + preview), cameras.json and scene.npz (TTT models).
+        sparse/ (COLMAP), depth/ (16-bit PNG + preview), cameras.json, scene.npz (TTT models) and
+        bundle_adjustment.json (after `refine`).
 
         A non-empty `out_dir` is refused unless overwrite, which replaces it whole (never a mix of two
         runs' files; the old folder stays until the new one is complete)."""
@@ -117,6 +133,8 @@ class Reconstruction:
             export.write_json(os.path.join(tmp, "cameras.json"), self._cameras_json(scales))
             if self.scene is not None:
                 self.scene.save(os.path.join(tmp, "scene.npz"))
+            if self.refine_report is not None:
+                export.write_json(os.path.join(tmp, "bundle_adjustment.json"), self.refine_report.to_json())
         return {"points": len(xyz), "views": len(self.frames), "out_dir": os.path.abspath(out_dir)}
 
     def _cameras_json(self, depth_scales) -> dict:
