@@ -1,14 +1,15 @@
 """Every Python block of the README runs, in order, against the tiny models: a documented snippet that
 breaks fails CI. The blocks name real checkpoints ("VGGT-1B", "vgg-ttt") and a photo folder; here those
-are a Hugging Face-style folder of the tiny fixture VGGT weights, the bundled (trained) demo VGG-T³ and
-the bundled example photos."""
+are a Hugging Face-style folder of the tiny fixture VGGT weights (track head included), the bundled
+(trained) demo VGG-T³ and the bundled example photos."""
 
 import os
 import re
 import shutil
 
 import pytest
-from util import assemble_weights
+from safetensors.numpy import load_file, save_file
+from util import assemble_weights, fixture_path
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -24,8 +25,11 @@ def test_the_readme_has_python_blocks():
 
 @pytest.mark.slow
 def test_every_readme_python_block_runs(tmp_path, monkeypatch):
-    os.makedirs(tmp_path / "VGGT-1B")
-    assemble_weights("vggt_tiny", str(tmp_path / "VGGT-1B" / "model.safetensors"))
+    os.makedirs(tmp_path / "VGGT-1B")  # the tiny fixture VGGT with its track head, as VGGT-1B has one
+    weights = str(tmp_path / "VGGT-1B" / "model.safetensors")
+    sd = load_file(assemble_weights("vggt_tiny", weights))
+    sd.update(load_file(fixture_path("vggt_track_tiny", "track_weights.safetensors")))
+    save_file(sd, weights)
     shutil.copytree(os.path.join(ROOT, "vggt3_jax", "demo", "model"), tmp_path / "vgg-ttt")
     shutil.copytree(os.path.join(ROOT, "vggt3_jax", "demo", "example"), tmp_path / "photos")
     monkeypatch.chdir(tmp_path)
