@@ -54,7 +54,7 @@ def test_outputs_reread_by_their_libraries(reconstruction, photos):
     assert ply.colors.shape[0] == len(ply.vertices)
     glb = trimesh.load(out / "scene.glb")
     assert sum(name.startswith("camera_") for name in glb.geometry) == 3
-    rec = pycolmap.Reconstruction(str(out / "sparse"))
+    rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
     assert rec.num_images() == 3 and rec.num_points3D() == len(ply.vertices)
     for img in rec.images.values():
         cam = rec.cameras[img.camera_id]
@@ -64,6 +64,18 @@ def test_outputs_reread_by_their_libraries(reconstruction, photos):
         np.testing.assert_allclose(cam.params, np.array(view["intrinsic"])[[0, 1, 0, 1], [0, 1, 2, 2]], rtol=1e-6)
         np.testing.assert_allclose(cam.params[2:], [w / 2, h / 2], rtol=1e-6)  # principal point: image centre
         np.testing.assert_allclose(img.cam_from_world().matrix(), np.array(view["cam_from_world"]), atol=1e-5)
+        # images/ beside sparse/0 holds the original image under the model's name (what trainers open)
+        assert cv2.imread(str(out / "images" / img.name)).shape[:2] == (h, w)
+        np.testing.assert_array_equal(cv2.imread(str(out / "images" / img.name)), cv2.imread(str(photos / img.name)))
+    # nerfstudio transforms.json: the same cameras, OpenGL axes, intrinsics at the original size
+    tf = json.loads((out / "transforms.json").read_text())
+    assert [f["file_path"] for f in tf["frames"]] == [f"images/{v['name']}" for v in cams["views"]]
+    for f, view in zip(tf["frames"], cams["views"]):
+        c2w = np.array(f["transform_matrix"]) @ np.diag([1.0, -1.0, -1.0, 1.0])  # back to OpenCV axes
+        np.testing.assert_allclose(c2w, np.array(view["world_from_cam"]), atol=1e-6)
+        K = np.array(view["intrinsic"])
+        np.testing.assert_allclose([f["fl_x"], f["fl_y"], f["cx"], f["cy"]], K[[0, 1, 0, 1], [0, 1, 2, 2]])
+        assert [f["h"], f["w"]] == view["original_size_hw"]
     d16 = cv2.imread(str(out / "depth" / "img1.png"), cv2.IMREAD_UNCHANGED)
     assert d16.dtype == np.uint16
     np.testing.assert_allclose(d16 * cams["views"][1]["depth_png_scale"], pred["depth"][1, ..., 0],
@@ -166,7 +178,7 @@ def test_no_arguments_reconstructs_the_bundled_example(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     assert cli.main([]) == 0  # python infer.py: demo model, example scene, ./output
     pred = np.load(tmp_path / "output" / "predictions.npz")
-    assert pred["depth"].shape == (8, 70, 70, 1) and (tmp_path / "output" / "sparse" / "images.bin").exists()
+    assert pred["depth"].shape == (8, 70, 70, 1) and (tmp_path / "output" / "sparse" / "0" / "images.bin").exists()
 
 
 def test_bundle_adjustment_and_known_intrinsics(tmp_path, capsys):
@@ -182,13 +194,17 @@ def test_bundle_adjustment_and_known_intrinsics(tmp_path, capsys):
     report = json.loads((out / "bundle_adjustment.json").read_text())
     assert set(report) >= {"refined", "dropped", "inliers", "tracks", "reproj_before_px", "reproj_after_px"}
     assert len(report["refined"]) + len(report["dropped"]) == 8
-    cams = pycolmap.Reconstruction(str(out / "sparse")).cameras
+    cams = pycolmap.Reconstruction(str(out / "sparse" / "0")).cameras
     np.testing.assert_allclose([c.params[0] for c in cams.values()], 61.5, rtol=1e-5)  # fixed in BA
     out2 = tmp_path / "known"
     assert cli.main([example, "--checkpoint", "demo", "--focal-px", "61.5", "--output", str(out2)]) == 0
     assert "known intrinsics replace the predicted ones" in capsys.readouterr().out
-    cams = pycolmap.Reconstruction(str(out2 / "sparse")).cameras
+    cams = pycolmap.Reconstruction(str(out2 / "sparse" / "0")).cameras
     np.testing.assert_allclose([c.params[0] for c in cams.values()], 61.5, rtol=1e-5)
+    one = os.path.join(example, sorted(os.listdir(example))[0])
+    assert cli.main([one, "--checkpoint", "demo", "--ba", "--output", str(tmp_path / "one")]) == 0
+    text = capsys.readouterr().out
+    assert "bundle adjustment needs at least 2 views: skipped" in text and "reconstructed 1 view ->" in text
 
 
 @pytest.mark.slow

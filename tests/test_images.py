@@ -141,6 +141,22 @@ def test_video_frames_are_sampled(tmp_path):
         load_images(str(tmp_path / "bad.mp4"))
 
 
+def test_original_images_are_exported_for_trainers(tmp_path):
+    """images/ beside sparse/0: video frames decoded again at their full size, files linked or copied."""
+    from vggt3_jax.export import write_original_images
+
+    path = _video(tmp_path / "v.avi", fps=10.0, frames=30)
+    cv2.imwrite(str(tmp_path / "photo.png"), np.full((20, 30, 3), 77, np.uint8))
+    images, frames = load_images([path, str(tmp_path / "photo.png")], fps=2.0, target=28)
+    write_original_images(str(tmp_path / "images"), frames, images)
+    for f in frames[:-1]:
+        frame = cv2.imread(str(tmp_path / "images" / f.name))
+        index = int(f.name[-10:-4])
+        assert frame.shape == (24, 32, 3) and abs(float(frame.mean()) - index * 200 // 30) < 3, f.name
+    np.testing.assert_array_equal(cv2.imread(str(tmp_path / "images" / "photo.png")),
+                                  cv2.imread(str(tmp_path / "photo.png")))
+
+
 def test_video_is_sampled_by_timestamp(tmp_path):
     """fps=2 of a 5 fps video is 2 frames per second (the first of every half second), not every 2nd
     frame (2.5 per second); fps must be positive."""

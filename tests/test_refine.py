@@ -9,6 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from vggt3_jax import matching, refine
 from vggt3_jax.data.images import Frame, InputError
+from vggt3_jax.data.preprocess import intrinsics_to_original
 from vggt3_jax.data.synthetic import make_scene
 from vggt3_jax.eval.metrics import relative_pose_errors
 from vggt3_jax.intrinsics import from_focal, read_intrinsics
@@ -97,7 +98,7 @@ def test_intrinsics_between_model_and_original_pixels(scene):
     K = np.array([[60.0, 0, 35.0], [0, 61.0, 28.0], [0, 0, 1]])
     cam = np.array([[0.1, -0.2, 2.0], [-0.3, 0.1, 3.0]])
     model_xy = (cam @ K.T)[:, :2] / cam[:, 2:]
-    orig = refine.intrinsic_to_original(K, FRAME)
+    orig = intrinsics_to_original(K, FRAME)
     orig_xy = (cam @ orig.T)[:, :2] / cam[:, 2:]
     np.testing.assert_allclose(matching.to_model(orig_xy, FRAME), model_xy)  # one point, both pixel grids
     rec = _rec(scene, scene.extrinsic)
@@ -123,13 +124,13 @@ def test_triangulate_and_tracks():
 
 def test_intrinsics_files(tmp_path):
     frames = [Frame("a.png", "a.png", (480, 640), (0, 0), (1, 1)), Frame("b.png", "b.png", (480, 640), (0, 0), (1, 1))]
-    K = [[500.0, 0, 319.5], [0, 501.0, 239.5], [0, 0, 1]]
+    K = [[500.0, 0, 320.0], [0, 501.0, 240.0], [0, 0, 1]]
     (tmp_path / "shared.json").write_text(json.dumps({"K": K}))
     (tmp_path / "per.json").write_text(json.dumps({"a.png": K, "b.png": K}))
     (tmp_path / "cameras.txt").write_text("# COLMAP\n1 PINHOLE 640 480 500 501 320 240\n")
     for name in ("shared.json", "per.json", "cameras.txt"):
         np.testing.assert_allclose(read_intrinsics(str(tmp_path / name), frames), [K, K], err_msg=name)
-    np.testing.assert_allclose(from_focal(500.0, frames)[0], [[500, 0, 319.5], [0, 500, 239.5], [0, 0, 1]])
+    np.testing.assert_allclose(from_focal(500.0, frames)[0], [[500, 0, 320], [0, 500, 240], [0, 0, 1]])
     (tmp_path / "missing.json").write_text(json.dumps({"a.png": K}))
     with pytest.raises(InputError, match=r"missing\.json: no intrinsics for b\.png"):
         read_intrinsics(str(tmp_path / "missing.json"), frames)

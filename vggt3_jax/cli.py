@@ -131,7 +131,8 @@ def cmd_reconstruct(args) -> int:
     rec = _cameras(rec, args)
     summary = rec.save(args.output, conf_percentile=args.conf_percentile, source=args.points,
                        overwrite=args.overwrite)
-    print(f"reconstructed {summary['views']} views -> {summary['out_dir']}: {summary['points']:,} points kept "
+    views = f"{summary['views']} view" + ("s" if summary["views"] != 1 else "")
+    print(f"reconstructed {views} -> {summary['out_dir']}: {summary['points']:,} points kept "
           f"(conf ≥ p{args.conf_percentile:g}), {time.time() - t0:.1f} s, peak host memory {_peak_rss_gib():.2f} GiB")
     return 0
 

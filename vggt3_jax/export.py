@@ -128,3 +128,62 @@ def write_colmap(folder: str, names, orig_hw, K_orig, extrinsic, xyz, rgb, uv_or
             rec.add_point3D(np.asarray(xyz[j], np.float64), track, np.asarray(rgb[j], np.uint8))
     rec.write(folder)
     return rec
+
+
+def write_original_images(folder: str, frames, model_images) -> None:
+    """images/ beside sparse/0 (the layout splatting trainers read): each input under its output name.
+
+    Image files are linked or copied unchanged (re-encoded only when EXIF rotates them, so the pixels
+    match the intrinsics); video frames are decoded again at their original resolution; arrays are
+    written as the model saw them.
+    """
+    import re
+    import shutil
+
+    from .data.images import VIDEO_EXTS, read_image
+
+    os.makedirs(folder, exist_ok=True)
+    videos: dict = {}
+    for i, f in enumerate(frames):
+        dst = os.path.join(folder, f.name)
+        m = re.search(r"_(\d+)\.png$", f.name)
+        if f.source == "<array>" or not os.path.isfile(f.source):
+            _write_rgb(dst, np.moveaxis(np.asarray(model_images[i]), 0, -1))
+        elif m and f.source.lower().endswith(VIDEO_EXTS):
+            videos.setdefault(f.source, {})[int(m.group(1))] = dst
+        elif cv2.imread(f.source, cv2.IMREAD_UNCHANGED).shape[:2] != tuple(f.orig_hw):  # EXIF-rotated
+            _write_rgb(dst, read_image(f.source))
+        else:
+            try:
+                os.link(f.source, dst)
+            except OSError:
+                shutil.copyfile(f.source, dst)
+    for path, wanted in videos.items():
+        cap = cv2.VideoCapture(path)
+        for i in range(max(wanted) + 1):
+            ok, bgr = cap.read()
+            if not ok:
+                break
+            if i in wanted:
+                cv2.imwrite(wanted[i], bgr)
+        cap.release()
+
+
+def _write_rgb(path: str, rgb01: np.ndarray):
+    bgr = (np.clip(rgb01, 0, 1) * 255).round().astype(np.uint8)[..., ::-1]
+    if not cv2.imwrite(path, bgr, [cv2.IMWRITE_JPEG_QUALITY, 95]):
+        raise OSError(f"{path}: could not be written")
+
+
+def transforms_json(names, orig_hw, K_orig, extrinsic) -> dict:
+    """nerfstudio's transforms.json: per frame the camera-to-world matrix in OpenGL axes (x right, y up,
+    z back) and intrinsics at the original image size (pixel centres at +½, as COLMAP)."""
+    gl = np.diag([1.0, -1.0, -1.0, 1.0])
+    frames = []
+    for name, (h, w), K, ext in zip(names, orig_hw, K_orig, extrinsic):
+        c2w = np.linalg.inv(np.vstack([np.asarray(ext, np.float64), [0, 0, 0, 1]]))
+        frames.append({"file_path": f"images/{name}", "transform_matrix": (c2w @ gl).tolist(),
+                       "fl_x": float(K[0, 0]), "fl_y": float(K[1, 1]), "cx": float(K[0, 2]), "cy": float(K[1, 2]),
+                       "w": int(w), "h": int(h)})
+    return {"camera_model": "OPENCV", "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0, "ply_file_path": "points.ply",
+            "frames": frames}

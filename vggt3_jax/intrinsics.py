@@ -2,9 +2,11 @@
 
 Formats (`--intrinsics FILE`):
   JSON   a 3×3 list or {"K": 3×3} shared by all images; {"<image name>": 3×3, ...} per image; or a list
-         of S 3×3 lists in input order. Pixel convention: OpenCV (pixel centres at integers).
+         of S 3×3 lists in input order.
   COLMAP cameras.txt: one camera (shared) or one per image in input order; PINHOLE, SIMPLE_PINHOLE,
          SIMPLE_RADIAL, RADIAL and OPENCV (their distortion is ignored, and said so).
+Pixel convention: COLMAP's, as every export writes it (pixel centres at +½: the image centre is
+(W/2, H/2)); an OpenCV-calibrated K (centres at integers) needs ½ added to cx and cy.
 """
 
 from __future__ import annotations
@@ -69,8 +71,7 @@ def _from_colmap(path: str, n: int):
         cams = cams * n
     if len(cams) != n:
         raise InputError(f"{path}: {len(cams)} cameras for {n} images; expected one shared camera or one per image")
-    # COLMAP puts pixel centres at +0.5; this project's convention (OpenCV) at integers
-    return np.stack([K - np.array([[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]]) for K in cams])
+    return np.stack(cams)
 
 
 def read_intrinsics(path: str, frames) -> np.ndarray:
@@ -85,5 +86,5 @@ def from_focal(focal_px: float, frames) -> np.ndarray:
     """K with focal `focal_px` (original pixels) and the principal point at each image's centre."""
     if not focal_px > 0:
         raise InputError(f"--focal-px {focal_px}: expected a positive focal length in pixels")
-    return np.stack([np.array([[focal_px, 0, (w - 1) / 2], [0, focal_px, (h - 1) / 2], [0, 0, 1]])
+    return np.stack([np.array([[focal_px, 0, w / 2], [0, focal_px, h / 2], [0, 0, 1]])
                      for h, w in (f.orig_hw for f in frames)])

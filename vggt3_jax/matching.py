@@ -1,8 +1,9 @@
 """Correspondences for bundle adjustment: SIFT on the original images, matched across the view pairs
 to compare, verified by a RANSAC epipolar geometry and by the predicted geometry, joined into tracks.
 
-Pixel convention: model-input coordinates as VGGT unprojects depth (pixel centres at integers), and
-x_orig + ½ = (x_model + ½ − offset)·scale for the original image (OpenCV keypoints, centres at integers).
+Pixel convention, as every export (COLMAP, cameras.json, transforms.json): continuous coordinates with
+pixel centres at +½ (an image's centre is (W/2, H/2)); original and model-input pixels relate by
+x_orig = (x_model − offset)·scale. OpenCV keypoints (centres at integers) get their +½ here.
 """
 
 from __future__ import annotations
@@ -41,15 +42,16 @@ def features(grays: list, max_features: int):
 
 
 def to_model(xy_orig, frame):
+    """Original-image coordinates -> model-input ones (the inverse of x_orig = (x_model − offset)·scale)."""
     (sx, sy), (ox, oy) = frame.scale_xy, frame.offset_xy
-    return np.stack([(xy_orig[:, 0] + 0.5) / sx + ox - 0.5, (xy_orig[:, 1] + 0.5) / sy + oy - 0.5], -1)
+    return np.stack([xy_orig[:, 0] / sx + ox, xy_orig[:, 1] / sy + oy], -1)
 
 
 def lift(depth_hw, K, extrinsic, xy):
-    """World points of pixels `xy` [n, 2] from the view's depth (nearest pixel), intrinsics and pose."""
+    """World points of points `xy` [n, 2] from the depth of the pixel they fall in, intrinsics and pose."""
     h, w = depth_hw.shape
-    u = np.clip(np.round(xy[:, 0]).astype(int), 0, w - 1)
-    v = np.clip(np.round(xy[:, 1]).astype(int), 0, h - 1)
+    u = np.clip(np.floor(xy[:, 0]).astype(int), 0, w - 1)
+    v = np.clip(np.floor(xy[:, 1]).astype(int), 0, h - 1)
     d = depth_hw[v, u]
     cam = np.stack([(xy[:, 0] - K[0, 2]) / K[0, 0] * d, (xy[:, 1] - K[1, 2]) / K[1, 1] * d, d], -1)
     rot, t = extrinsic[:, :3], extrinsic[:, 3]
@@ -175,6 +177,7 @@ def correspondences(rec, max_features: int, max_pairs: int, thresh_px: float, ep
     depth, K, ext = rec.depth.astype(np.float64), rec.intrinsic.astype(np.float64), rec.extrinsic.astype(np.float64)
     images = rec.predictions["images"]
     feats = features([original_gray(f, im) for f, im in zip(rec.frames, images)], max_features)
+    feats = [(xy + 0.5, desc) for xy, desc in feats]  # OpenCV pixel centres -> the exports' convention
     model_xy = [to_model(xy, f) for (xy, _), f in zip(feats, rec.frames)]
     matches = {}
     for i, j in overlapping_pairs(depth, K, ext, rec._inside_original(), max_pairs):

@@ -115,8 +115,9 @@ class Reconstruction:
     def save(self, out_dir: str, conf_percentile: float = 50.0, source: str = "depth",
              overwrite: bool = False) -> dict:
         """All outputs into `out_dir`, written atomically: predictions.npz, points.ply, scene.glb,
-        sparse/ (COLMAP), depth/ (16-bit PNG + preview), cameras.json, scene.npz (TTT models) and
-        bundle_adjustment.json (after `refine`).
+        sparse/0/ (COLMAP) beside images/ (the original images), transforms.json (nerfstudio),
+        depth/ (16-bit PNG + preview), cameras.json, scene.npz (TTT models) and bundle_adjustment.json
+        (after `refine`).
 
         A non-empty `out_dir` is refused unless overwrite, which replaces it whole (never a mix of two
         runs' files; the old folder stays until the new one is complete)."""
@@ -128,7 +129,11 @@ class Reconstruction:
             export.write_ply(os.path.join(tmp, "points.ply"), xyz, rgb)
             export.write_glb(os.path.join(tmp, "scene.glb"), xyz, rgb, self.extrinsic, self.intrinsic,
                              p["images"].shape[-2:])
-            self._colmap(os.path.join(tmp, "sparse"), conf_percentile, source, 100_000, 0)
+            self._colmap(os.path.join(tmp, "sparse", "0"), conf_percentile, source, 100_000, 0)
+            export.write_original_images(os.path.join(tmp, "images"), self.frames, p["images"])
+            export.write_json(os.path.join(tmp, "transforms.json"),
+                              export.transforms_json(self.names, [f.orig_hw for f in self.frames],
+                                                     self.intrinsic_original, self.extrinsic))
             scales = export.write_depth_pngs(os.path.join(tmp, "depth"), self.depth, self.names)
             export.write_json(os.path.join(tmp, "cameras.json"), self._cameras_json(scales))
             if self.scene is not None:

@@ -21,6 +21,7 @@ import sys
 
 import numpy as np
 
+from .data.preprocess import intrinsics_to_original
 from .matching import correspondences, largest_component, lift, project, triangulate
 
 
@@ -46,15 +47,6 @@ class RefineReport:
         if self.dropped:
             out.append(f"  kept the predicted camera (too few inliers) for: {', '.join(self.dropped)}")
         return out
-
-
-def intrinsic_to_original(K, frame):
-    """Model-input intrinsics in the module's pixel convention -> the original image's."""
-    (sx, sy), (ox, oy) = frame.scale_xy, frame.offset_xy
-    out = np.array(K, np.float64)
-    out[0, 0], out[0, 2] = K[0, 0] * sx, (K[0, 2] + 0.5 - ox) * sx - 0.5
-    out[1, 1], out[1, 2] = K[1, 1] * sy, (K[1, 2] + 0.5 - oy) * sy - 0.5
-    return out
 
 
 def _colmap_model(names, sizes_hw, K, ext, kps, tracks, points, colors, views):
@@ -226,10 +218,10 @@ def refine(rec, *, intrinsics=None, fix_intrinsics: bool | None = None, max_feat
     if len(views) < 2 or not tracks:
         return rec, RefineReport([], names, dict.fromkeys(names, 0), 0, float("nan"), float("nan"))
     # known intrinsics go into the adjustment exactly as given (original pixels, like the keypoints)
-    K_orig = known if known is not None else np.stack([intrinsic_to_original(k, f) for k, f in zip(K, frames)])
+    K_orig = known if known is not None else np.stack([intrinsics_to_original(k, f) for k, f in zip(K, frames)])
     points = [_initial_point(t, kps, kps_m, depth, K, K_orig, ext, 4 * max_reproj) for t in tracks]
     rgb = np.moveaxis(rec.predictions["images"], 1, -1)
-    colors = [(rgb[v][tuple(np.clip(np.round(kps_m[v][k][::-1]).astype(int), 0, [h - 1, w - 1]))] * 255).round()
+    colors = [(rgb[v][tuple(np.clip(np.floor(kps_m[v][k][::-1]).astype(int), 0, [h - 1, w - 1]))] * 255).round()
               for (v, k), *_ in tracks]  # each track's first observation
     model, ids = _colmap_model(names, [f.orig_hw for f in frames], K_orig, ext, kps, tracks, points, colors, views)
     for _ in range(2):  # adjust, drop what still reprojects badly, adjust again
