@@ -134,6 +134,3 @@ def query_pos_embed(query_xy_n2, h: int, w: int, dim: int, float32_quirk: bool):
         return sample_float32_like_torch(table, query_xy_n2).astype(jnp.float64)
     src = table.astype(np.float32) if float32_quirk else table
     return bilinear_sample(jnp.asarray(src, query_xy_n2.dtype), query_xy_n2, "border")
-
-
-batched_corr_sample = jax.vmap(corr_sample, in_axes=(0, 0, 0, None))
