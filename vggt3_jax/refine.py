@@ -21,7 +21,7 @@ import sys
 
 import numpy as np
 
-from .data.preprocess import intrinsics_to_original
+from .data.preprocess import intrinsics_to_model, intrinsics_to_original
 from .matching import correspondences, largest_component, lift, project, triangulate
 
 
@@ -150,16 +150,6 @@ def _align(ext_pred, ext_ref, views):
     return out
 
 
-def intrinsic_to_model(K_orig, frame):
-    """Original-size intrinsics -> model-input ones, the inverse of the exports' mapping
-    (`data.preprocess.intrinsics_to_original`), so known intrinsics come back out unchanged."""
-    (sx, sy), (ox, oy) = frame.scale_xy, frame.offset_xy
-    out = np.array(K_orig, np.float64)
-    out[0, 0], out[0, 2] = K_orig[0, 0] / sx, K_orig[0, 2] / sx + ox
-    out[1, 1], out[1, 2] = K_orig[1, 1] / sy, K_orig[1, 2] / sy + oy
-    return out
-
-
 def with_intrinsics(rec, K_orig):
     """`rec` with known intrinsics (original image size; [3, 3] shared or [S, 3, 3]) replacing the
     predicted ones, and the outputs that depend on them (pose encoding, points from depth) recomputed."""
@@ -170,7 +160,7 @@ def with_intrinsics(rec, K_orig):
     if not ok or not np.isfinite(K_orig).all() or (K_orig[:, [0, 1], [0, 1]] <= 0).any():
         raise ValueError(f"intrinsics must be finite [3, 3] or [{len(rec.frames)}, 3, 3] with positive focal "
                          f"lengths; got shape {K_orig.shape}")
-    K = np.stack([intrinsic_to_model(k, f) for k, f in zip(K_orig, rec.frames)])
+    K = np.stack([intrinsics_to_model(k, f) for k, f in zip(K_orig, rec.frames)])
     return _with_cameras(rec, rec.extrinsic, K)
 
 

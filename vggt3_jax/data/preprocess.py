@@ -89,6 +89,16 @@ def intrinsics_to_original(K: np.ndarray, frame: Frame) -> np.ndarray:
     return out
 
 
+def intrinsics_to_model(K: np.ndarray, frame: Frame) -> np.ndarray:
+    """The inverse of `intrinsics_to_original`: original-size intrinsics (known ones) -> model-input ones."""
+    sx, sy = frame.scale_xy
+    ox, oy = frame.offset_xy
+    out = np.array(K, np.float64).copy()
+    out[0, 0], out[0, 2] = K[0, 0] / sx, K[0, 2] / sx + ox
+    out[1, 1], out[1, 2] = K[1, 1] / sy, K[1, 2] / sy + oy
+    return out
+
+
 def load_images(paths, mode: str = "crop", fps: float = 1.0, target: int = TARGET, progress: bool = False):
     """Files, folders or videos -> (images [S, 3, H, W] float32 in [0, 1], frames) in a deterministic order.
 
