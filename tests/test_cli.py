@@ -201,6 +201,10 @@ def test_bundle_adjustment_and_known_intrinsics(tmp_path, capsys):
     assert "known intrinsics replace the predicted ones" in capsys.readouterr().out
     cams = pycolmap.Reconstruction(str(out2 / "sparse" / "0")).cameras
     np.testing.assert_allclose([c.params[0] for c in cams.values()], 61.5, rtol=1e-5)
+    from vggt3_jax.reconstruction import Reconstruction  # the viewer's toggle: the predicted poses, kept
+
+    np.testing.assert_array_equal(Reconstruction.open(str(out)).cameras_before_ba[0],
+                                  Reconstruction.open(str(out2)).extrinsic)
     one = os.path.join(example, sorted(os.listdir(example))[0])
     assert cli.main([one, "--checkpoint", "demo", "--ba", "--output", str(tmp_path / "one")]) == 0
     text = capsys.readouterr().out

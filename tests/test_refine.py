@@ -39,7 +39,7 @@ def _rec(sc, ext, extra_blank_view=False):
     frames = [Frame(f"v{i}.png", "<array>", (h, w), (0.0, 0.0), (1.0, 1.0)) for i in range(s)]
     preds = {"images": images, "depth": depth[..., None], "depth_conf": np.ones((s, h, w), np.float32),
              "extrinsic": ext.astype(np.float32), "intrinsic": K}
-    return refine._with_cameras(Reconstruction(preds, frames), preds["extrinsic"], K)
+    return refine.with_cameras(Reconstruction(preds, frames), preds["extrinsic"], K)
 
 
 def _rot_errors(a, b):
@@ -68,7 +68,7 @@ def test_bundle_adjustment_recovers_perturbed_cameras(scene):
     assert f"{len(idx)} views refined" in report.lines()[0] and "v20.png" in report.lines()[1]
     # outputs that depend on the cameras follow them
     np.testing.assert_allclose(out.predictions["world_points_from_depth"][1],
-                               np.asarray(refine._with_cameras(out, out.extrinsic, out.intrinsic)
+                               np.asarray(refine.with_cameras(out, out.extrinsic, out.intrinsic)
                                           .predictions["world_points_from_depth"][1]), atol=1e-5)
     json.dumps(report.to_json(), allow_nan=False)
 

@@ -44,6 +44,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="points from unprojected depth (default) or the point head")
     r.add_argument("--output", default="output", help="output folder (new or empty, unless --overwrite)")
     r.add_argument("--overwrite", action="store_true", help="replace a non-empty --output (atomically)")
+    r.add_argument("--out-of-core", action="store_true",
+                   help="write images and per-view outputs to --output/predictions/ as they are produced and "
+                        "stream the views (--stream-chunk auto unless given): host memory stays flat in the "
+                        "number of views, which disk bounds instead")
     r.add_argument("--ba", action="store_true", help="refine the cameras by bundle adjustment (pycolmap) on "
                                                      "features matched across overlapping views")
     r.add_argument("--intrinsics", help="known intrinsics at the original image size: JSON (3×3 shared, or per "
@@ -61,9 +65,11 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("output")
     c.add_argument("--config")
     c.add_argument("--overwrite", action="store_true")
-    v = sub.add_parser("view", help="open a reconstruction in a viser viewer on localhost")
+    v = sub.add_parser("view", help="open a reconstruction in a viser web viewer")
     v.add_argument("folder")
-    v.add_argument("--port", type=int, default=8080)
+    v.add_argument("--port", type=int, default=8080, help="port (the next free one if taken; the address is printed)")
+    v.add_argument("--host", default="127.0.0.1", help="interface to listen on (0.0.0.0: reachable from other "
+                                                       "machines, e.g. a remote GPU box; default: this machine only)")
     return parser
 
 
@@ -126,11 +132,18 @@ def cmd_reconstruct(args) -> int:
     files, _ = list_inputs(args.inputs)  # bad paths are reported before any model is loaded
     t0 = time.time()
     model = load(args)  # also settles --size
-    rec = vggt3_jax.reconstruct(model, files, mode=args.mode, ttt_steps=steps, mesh=mesh,
-                                stream_chunk=chunk, fps=args.fps, size=args.size, progress=True)
-    rec = _cameras(rec, args)
-    summary = rec.save(args.output, conf_percentile=args.conf_percentile, source=args.points,
-                       overwrite=args.overwrite)
+    run = dict(mode=args.mode, ttt_steps=steps, mesh=mesh, stream_chunk=chunk, fps=args.fps, size=args.size,
+               progress=True)
+    save = dict(conf_percentile=args.conf_percentile, source=args.points)
+    if args.out_of_core:
+        if chunk is None and model.config.mixer.kind == "ttt":
+            run["stream_chunk"] = "auto"
+        with export.replaced_dir(args.output, overwrite=True) as tmp:  # the whole folder appears at the end
+            summary = vggt3_jax.reconstruct(model, files, output_dir=tmp, overwrite=True, **run).save(tmp, **save)
+        summary["out_dir"] = os.path.abspath(args.output)
+    else:
+        rec = _cameras(vggt3_jax.reconstruct(model, files, **run), args)
+        summary = rec.save(args.output, overwrite=args.overwrite, **save)
     views = f"{summary['views']} view" + ("s" if summary["views"] != 1 else "")
     print(f"reconstructed {views} -> {summary['out_dir']}: {summary['points']:,} points kept "
           f"(conf ≥ p{args.conf_percentile:g}), {time.time() - t0:.1f} s, peak host memory {_peak_rss_gib():.2f} GiB")
@@ -143,6 +156,9 @@ def _check_camera_args(args):
 
     if args.intrinsics and args.focal_px is not None:
         raise UsageError("give --intrinsics or --focal-px, not both")
+    if args.out_of_core and (args.ba or args.intrinsics or args.focal_px is not None):
+        raise UsageError("--out-of-core keeps the views on disk; --ba, --intrinsics and --focal-px read every "
+                         "view into memory: run them without --out-of-core")
     if args.focal_px is not None and not args.focal_px > 0:
         raise UsageError(f"--focal-px {args.focal_px:g}: expected a positive focal length in original pixels")
     if args.intrinsics and not os.path.isfile(args.intrinsics):
@@ -227,7 +243,9 @@ def cmd_view(args) -> int:
         raise UsageError("the viewer needs viser: pip install 'vggt3-jax[view]'") from None
     from vggt3_jax.viewer import serve
 
-    serve(args.folder, args.port)
+    if not 0 <= args.port <= 65535:
+        raise UsageError(f"--port {args.port}: expected a port number in 0-65535")
+    serve(args.folder, args.port, args.host)
     return 0
 
 

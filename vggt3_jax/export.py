@@ -171,7 +171,8 @@ def write_original_images(folder: str, frames, model_images) -> None:
 
 def _write_rgb(path: str, rgb01: np.ndarray):
     bgr = (np.clip(rgb01, 0, 1) * 255).round().astype(np.uint8)[..., ::-1]
-    if not cv2.imwrite(path, bgr, [cv2.IMWRITE_JPEG_QUALITY, 95]):
+    jpeg = os.path.splitext(path)[1].lower() in (".jpg", ".jpeg")  # PNG refuses (and warns on) the JPEG option
+    if not cv2.imwrite(path, bgr, [cv2.IMWRITE_JPEG_QUALITY, 95] if jpeg else []):
         raise OSError(f"{path}: could not be written")
 
 

@@ -94,6 +94,8 @@ def pad_views(images, view_mask, total: int):
     mask = np.ones((b, s), np.float32) if view_mask is None else np.asarray(jax.device_get(view_mask), np.float32)
     if total == s:
         return images, mask
+    if hasattr(images, "disk"):  # on-disk images (store.PaddedViews): padding is read as zeros
+        return type(images)(images.disk, total), np.concatenate([mask, np.zeros((b, total - s), np.float32)], 1)
     if isinstance(images, jax.ShapeDtypeStruct):  # shapes only (budget.footprint lowers without data)
         images = jax.ShapeDtypeStruct((b, total, *images.shape[2:]), images.dtype)
         return images, np.concatenate([mask, np.zeros((b, total - s), np.float32)], axis=1)
@@ -136,3 +138,13 @@ def gather(tree):
         return np.asarray(multihost_utils.process_allgather(a, tiled=True))
 
     return jax.tree.map(one, tree)
+
+
+def barrier(name: str, timeout_s: int = 3600) -> None:
+    """Every process waits here for the others (the distributed runtime's coordination-service barrier,
+    not a collective, so it waits as long as `timeout_s`); nothing to wait for with one process."""
+    if jax.process_count() == 1:
+        return
+    from jax._src import distributed  # the client jax.distributed.initialize() started (no public handle)
+
+    distributed.global_state.client.wait_at_barrier(f"vggt3:{name}", timeout_in_ms=timeout_s * 1000)

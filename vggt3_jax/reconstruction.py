@@ -7,10 +7,13 @@ import os
 
 import numpy as np
 
-from . import export
+from . import export, store
 from .data.images import Frame
 from .data.preprocess import intrinsics_to_original, load_images
 from .options import INFER_TTT_STEPS
+
+LAZY_MAX_POINTS = 10_000_000  # points.ply / scene.glb of an on-disk reconstruction (save's max_points)
+PERCENTILE_VALUES = 2**25  # confidences an exact percentile reads at most; beyond, evenly spaced views
 
 NPZ_KEYS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf", "images", "extrinsic",
             "intrinsic", "world_points_from_depth")
@@ -24,6 +27,30 @@ class Reconstruction:
     frames: list
     scene: object = None  # a localization Scene for TTT models
     refine_report: object = None  # the RefineReport of bundle adjustment, when `refine` made this one
+    folder: str | None = None  # the predictions/ folder of an on-disk (out-of-core) reconstruction
+    cameras_before_ba: tuple | None = None  # (extrinsic, intrinsic) the model predicted, after `refine`
+
+    @classmethod
+    def open(cls, folder: str) -> Reconstruction:
+        """A reconstruction written by `reconstruct(..., output_dir=)` or `infer.py --out-of-core` (its
+        predictions/ folder, read a view at a time) or by `save` (predictions.npz, read whole)."""
+        from .data.images import InputError
+        from .localization import Scene
+        from .sink import open_predictions, read_frames
+
+        pred = os.path.join(folder, "predictions")
+        scene_path, before = os.path.join(folder, "scene.npz"), os.path.join(folder, "cameras_before_ba.npz")
+        kw = dict(scene=Scene.load(scene_path) if os.path.isfile(scene_path) else None)
+        if os.path.isfile(before):
+            with np.load(before) as z:
+                kw["cameras_before_ba"] = (z["extrinsic"], z["intrinsic"])
+        if os.path.isfile(os.path.join(pred, "frames.json")):
+            return cls(open_predictions(pred), read_frames(pred), folder=os.path.abspath(pred), **kw)
+        if os.path.isfile(pred + ".npz") and os.path.isfile(os.path.join(folder, "frames.json")):
+            with np.load(pred + ".npz") as z:
+                return cls({k: z[k] for k in z.files}, read_frames(folder), **kw)
+        raise InputError(f"{folder}: no predictions/ (with frames.json) or predictions.npz and frames.json; "
+                         "expected a folder written by `infer.py reconstruct` or `Reconstruction.save`")
 
     def refine(self, **kw) -> Reconstruction:
         """Bundle-adjusted cameras (pycolmap; `vggt3_jax.refine.refine` has the options, e.g. known
@@ -31,7 +58,8 @@ class Reconstruction:
         from .refine import refine
 
         out, report = refine(self, **kw)
-        return dataclasses.replace(out, refine_report=report)
+        before = self.cameras_before_ba or (self.extrinsic, self.intrinsic)
+        return dataclasses.replace(out, refine_report=report, cameras_before_ba=before)
 
     def with_intrinsics(self, K_orig) -> Reconstruction:
         """Known intrinsics ([3, 3] or [S, 3, 3], original image size) in place of the predicted ones."""
@@ -66,33 +94,70 @@ class Reconstruction:
     def names(self) -> list[str]:
         return [f.name for f in self.frames]
 
-    def points(self, conf_percentile: float = 50.0, source: str = "depth", with_index: bool = False):
+    def points(self, conf_percentile: float = 50.0, source: str = "depth", with_index: bool = False,
+               max_points: int | None = None, seed: int = 0, views=None):
         """Confidence-filtered coloured points: (xyz [M,3], rgb uint8 [M,3]) (+ (view, v, u) indices).
 
         source "depth": depth unprojected with the predicted cameras (usually the more accurate);
         "pointmap": the point head. Keeps conf ≥ the given percentile of all views' confidences and drops
-        pixels that lie in padding (outside the original image).
+        pixels that lie in padding (outside the original image). max_points: at most this many, drawn
+        uniformly (seeded) from all kept points. Views are read a block at a time, so an on-disk
+        reconstruction holds only the points returned (its percentile is estimated from evenly spaced
+        views when the confidences exceed PERCENTILE_VALUES). views: only these view indices (the
+        percentile is still of all views' confidences), and only they are read.
         """
         if source not in ("depth", "pointmap"):
             raise ValueError(f"source must be 'depth' or 'pointmap', got {source!r}")
-        xyz = self.predictions["world_points_from_depth" if source == "depth" else "world_points"]
-        conf = self.predictions["depth_conf" if source == "depth" else "world_points_conf"]
-        keep = (conf >= np.percentile(conf, conf_percentile)) & (conf > 1e-5) & self._inside_original()
-        keep &= np.isfinite(xyz).all(-1)
-        idx = np.nonzero(keep)
-        rgb = (np.moveaxis(self.predictions["images"], 1, -1)[idx] * 255).round().astype(np.uint8)
-        out = (xyz[idx].astype(np.float32), rgb)
-        return (*out, np.stack(idx, -1)) if with_index else out
+        xyz_key, conf_key = ("world_points_from_depth", "depth_conf") if source == "depth" else \
+            ("world_points", "world_points_conf")
+        thresh = _percentile(self.predictions[conf_key], conf_percentile)
+        blocks = _runs(range(len(self.frames)) if views is None else self._view_indices(views))
+        pick = None
+        if max_points is not None:  # a counting pass first, only when the points may have to be drawn
+            total = sum(int(keep.sum()) for _, keep, _ in self._kept(xyz_key, conf_key, thresh, blocks, False))
+            if total > max_points:
+                pick = np.sort(np.random.default_rng(seed).choice(total, max_points, replace=False))
+        xyz, rgb, idx, seen = [], [], [], 0
+        for a, keep, (pts, img) in self._kept(xyz_key, conf_key, thresh, blocks, True):
+            where, n = np.nonzero(keep), int(keep.sum())
+            if pick is not None:
+                sel = pick[(pick >= seen) & (pick < seen + n)] - seen
+                where = tuple(w[sel] for w in where)
+            seen += n
+            xyz.append(pts[where].astype(np.float32))
+            rgb.append((np.moveaxis(img, 1, -1)[where] * 255).round().astype(np.uint8))
+            idx.append(np.stack([where[0] + a, where[1], where[2]], -1))
+        out = (np.concatenate(xyz) if xyz else np.zeros((0, 3), np.float32),
+               np.concatenate(rgb) if rgb else np.zeros((0, 3), np.uint8))
+        return (*out, np.concatenate(idx) if idx else np.zeros((0, 3), np.int64)) if with_index else out
 
-    def _inside_original(self) -> np.ndarray:
+    def _kept(self, xyz_key, conf_key, thresh, blocks, read_rgb: bool):
+        """(first view, keep mask, (xyz, images) or None) per block [a, e) of views."""
+        p = self.predictions
+        for a, e in blocks:
+            xyz, conf = store.views(p[xyz_key], a, e), store.views(p[conf_key], a, e)
+            keep = (conf >= thresh) & (conf > 1e-5) & self._inside_original(a, e) & np.isfinite(xyz).all(-1)
+            yield a, keep, ((xyz, store.views(p["images"], a, e)) if read_rgb else None)
+
+    def _view_indices(self, views) -> list[int]:
+        idx = sorted({int(v) for v in np.atleast_1d(views)})
+        if idx and not 0 <= idx[0] <= idx[-1] < len(self.frames):
+            raise ValueError(f"views must be indices in [0, {len(self.frames)}), got {list(np.atleast_1d(views))}")
+        return idx
+
+    def _inside_original(self, start: int = 0, stop: int | None = None) -> np.ndarray:
         s, _, h, w = self.predictions["images"].shape
         v, u = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
         masks = []
-        for f in self.frames:
+        for f in self.frames[start:stop]:
             x = (u + 0.5 - f.offset_xy[0]) * f.scale_xy[0]
             y = (v + 0.5 - f.offset_xy[1]) * f.scale_xy[1]
             masks.append((x >= 0) & (x < f.orig_hw[1]) & (y >= 0) & (y < f.orig_hw[0]))
         return np.stack(masks)
+
+    def view_depth(self, i: int) -> np.ndarray:
+        """Depth [H, W] of view i (read alone from an on-disk reconstruction)."""
+        return store.views(self.predictions["depth"], i, i + 1)[0, ..., 0]
 
     def to_colmap(self, out_dir: str, conf_percentile: float = 50.0, source: str = "depth",
                   max_points: int = 100_000, seed: int = 0):
@@ -102,45 +167,83 @@ class Reconstruction:
         return rec
 
     def _colmap(self, folder, conf_percentile, source, max_points, seed):
-        xyz, rgb, idx = self.points(conf_percentile, source, with_index=True)
-        if len(xyz) > max_points:
-            pick = np.sort(np.random.default_rng(seed).choice(len(xyz), max_points, replace=False))
-            xyz, rgb, idx = xyz[pick], rgb[pick], idx[pick]
+        xyz, rgb, idx = self.points(conf_percentile, source, with_index=True, max_points=max_points, seed=seed)
         f = [self.frames[i] for i in idx[:, 0]]
         uv = np.stack([[(u - fr.offset_xy[0]) * fr.scale_xy[0], (v - fr.offset_xy[1]) * fr.scale_xy[1]]
                        for (_, v, u), fr in zip(idx, f)]) if len(idx) else np.zeros((0, 2))
         return export.write_colmap(folder, self.names, [fr.orig_hw for fr in self.frames], self.intrinsic_original,
                                    self.extrinsic, xyz, rgb, uv, idx[:, 0])
 
-    def save(self, out_dir: str, conf_percentile: float = 50.0, source: str = "depth",
-             overwrite: bool = False) -> dict:
-        """All outputs into `out_dir`, written atomically: predictions.npz, points.ply, scene.glb,
-        sparse/0/ (COLMAP) beside images/ (the original images), transforms.json (nerfstudio),
-        depth/ (16-bit PNG + preview), cameras.json, scene.npz (TTT models) and bundle_adjustment.json
-        (after `refine`).
+    def save(self, out_dir: str, conf_percentile: float = 50.0, source: str = "depth", overwrite: bool = False,
+             max_points: int | None = None) -> dict:
+        """All outputs into `out_dir`, written atomically: predictions.npz (predictions/ for an on-disk
+        reconstruction), frames.json, points.ply, scene.glb, sparse/0/ (COLMAP) beside images/ (the
+        original images), transforms.json (nerfstudio), depth/ (16-bit PNG + preview), cameras.json,
+        scene.npz (TTT models), bundle_adjustment.json and cameras_before_ba.npz (after `refine`).
 
         A non-empty `out_dir` is refused unless overwrite, which replaces it whole (never a mix of two
-        runs' files; the old folder stays until the new one is complete)."""
+        runs' files; the old folder stays until the new one is complete). The folder an on-disk
+        reconstruction lives in is completed in place. max_points caps points.ply and scene.glb (default:
+        all points; LAZY_MAX_POINTS for an on-disk reconstruction)."""
+        if self.folder is not None and max_points is None:
+            max_points = LAZY_MAX_POINTS
+        if self.folder is not None and os.path.abspath(out_dir) == os.path.dirname(self.folder):
+            with export.staged_output(out_dir) as tmp:
+                return self._write(tmp, out_dir, conf_percentile, source, max_points)
         export.check_writable(out_dir, overwrite)
         with export.replaced_dir(out_dir, overwrite=True) as tmp:
-            p = self.predictions
+            return self._write(tmp, out_dir, conf_percentile, source, max_points)
+
+    def _write(self, tmp, out_dir, conf_percentile, source, max_points) -> dict:
+        from .sink import write_frames
+
+        p = self.predictions
+        if self.folder is None:
             np.savez(os.path.join(tmp, "predictions.npz"), **{k: p[k] for k in NPZ_KEYS if k in p})
-            xyz, rgb = self.points(conf_percentile, source)
-            export.write_ply(os.path.join(tmp, "points.ply"), xyz, rgb)
-            export.write_glb(os.path.join(tmp, "scene.glb"), xyz, rgb, self.extrinsic, self.intrinsic,
-                             p["images"].shape[-2:])
-            self._colmap(os.path.join(tmp, "sparse", "0"), conf_percentile, source, 100_000, 0)
-            export.write_original_images(os.path.join(tmp, "images"), self.frames, p["images"])
-            export.write_json(os.path.join(tmp, "transforms.json"),
-                              export.transforms_json(self.names, [f.orig_hw for f in self.frames],
-                                                     self.intrinsic_original, self.extrinsic))
-            scales = export.write_depth_pngs(os.path.join(tmp, "depth"), self.depth, self.names)
-            export.write_json(os.path.join(tmp, "cameras.json"), self._cameras_json(scales))
-            if self.scene is not None:
-                self.scene.save(os.path.join(tmp, "scene.npz"))
-            if self.refine_report is not None:
-                export.write_json(os.path.join(tmp, "bundle_adjustment.json"), self.refine_report.to_json())
+            write_frames(tmp, self.frames)
+        else:
+            self._write_predictions(os.path.join(tmp, "predictions"), out_dir)
+        xyz, rgb = self.points(conf_percentile, source, max_points=max_points)
+        export.write_ply(os.path.join(tmp, "points.ply"), xyz, rgb)
+        export.write_glb(os.path.join(tmp, "scene.glb"), xyz, rgb, self.extrinsic, self.intrinsic,
+                         p["images"].shape[-2:])
+        self._colmap(os.path.join(tmp, "sparse", "0"), conf_percentile, source, 100_000, 0)
+        export.write_original_images(os.path.join(tmp, "images"), self.frames, p["images"])
+        export.write_json(os.path.join(tmp, "transforms.json"),
+                          export.transforms_json(self.names, [f.orig_hw for f in self.frames],
+                                                 self.intrinsic_original, self.extrinsic))
+        depths = (self.view_depth(i) for i in range(len(self.frames)))
+        scales = export.write_depth_pngs(os.path.join(tmp, "depth"), depths, self.names)
+        export.write_json(os.path.join(tmp, "cameras.json"), self._cameras_json(scales))
+        if self.scene is not None:
+            self.scene.save(os.path.join(tmp, "scene.npz"))
+        if self.refine_report is not None:
+            export.write_json(os.path.join(tmp, "bundle_adjustment.json"), self.refine_report.to_json())
+        if self.cameras_before_ba is not None:  # the viewer's predicted / refined toggle
+            ext, K = self.cameras_before_ba
+            np.savez(os.path.join(tmp, "cameras_before_ba.npz"), extrinsic=ext, intrinsic=K)
         return {"points": len(xyz), "views": len(self.frames), "out_dir": os.path.abspath(out_dir)}
+
+    def _write_predictions(self, folder, out_dir):
+        """predictions/ of an on-disk reconstruction: its files linked (or copied) unless they are
+        already there, arrays changed since (known intrinsics, BA) written anew."""
+        import shutil
+
+        from .sink import write_frames
+
+        os.makedirs(folder, exist_ok=True)
+        own = os.path.abspath(out_dir) == os.path.dirname(self.folder)
+        for k, v in self.predictions.items():
+            dst = os.path.join(folder, k + ".npy")
+            if store.is_lazy(v) and not (own and os.path.dirname(v.path) == self.folder):
+                try:
+                    os.link(v.path, dst)
+                except OSError:
+                    shutil.copyfile(v.path, dst)
+            elif not store.is_lazy(v) and k in NPZ_KEYS:
+                np.save(dst, np.asarray(v))
+        if not own:
+            write_frames(folder, self.frames)
 
     def _cameras_json(self, depth_scales) -> dict:
         c2w = np.linalg.inv(np.concatenate([self.extrinsic, np.tile([[[0, 0, 0, 1]]], (len(self.frames), 1, 1))], 1))
@@ -162,23 +265,29 @@ def _as_frames(images: np.ndarray) -> list:
 
 
 def reconstruct(model, images, *, mode: str = "crop", ttt_steps=INFER_TTT_STEPS, mesh=None, stream_chunk=None,
-                fps: float = 1.0, size: int | None = None, progress: bool = False) -> Reconstruction:
+                fps: float = 1.0, size: int | None = None, progress: bool = False, output_dir: str | None = None,
+                overwrite: bool = False) -> Reconstruction:
     """Reconstruct a folder, a list of paths (images or videos) or an array [S,3,H,W] in [0, 1].
 
     Paths are loaded and preprocessed as the official demos do (`mode` crop|pad at width/long side
     `size`, default the model's own image size: 518 for the official models); TTT models also return
     the fitted localization Scene (`rec.scene`), streamed or not.
+
+    output_dir (out of core): the images and every per-view output go to `output_dir/predictions/`
+    as they are produced (layout: `vggt3_jax.sink`) and the returned Reconstruction reads them from
+    there a view at a time; with stream_chunk, host memory no longer grows with the number of views.
+    `rec.save(output_dir)` then adds the other exports to the same folder. A non-empty output_dir is
+    refused unless overwrite; the folder appears only once the run is complete.
     """
     import vggt3_jax
 
     size = size or model.config.dino.img_size
-    if isinstance(images, (str, os.PathLike)) or (isinstance(images, (list, tuple)) and images
-                                                   and isinstance(images[0], (str, os.PathLike))):
-        arr, frames = load_images(images, mode=mode, fps=fps, target=size, progress=progress)
-    else:
-        arr = np.asarray(images, np.float32)
-        arr = arr[0] if arr.ndim == 5 else arr
-        frames = _as_frames(arr)
+    if output_dir is not None:
+        from .sink import reconstruct_to_disk
+
+        return reconstruct_to_disk(model, images, output_dir, overwrite=overwrite, mode=mode, ttt_steps=ttt_steps,
+                                   mesh=mesh, stream_chunk=stream_chunk, fps=fps, size=size, progress=progress)
+    arr, frames = load_inputs(images, mode=mode, fps=fps, size=size, progress=progress)
     scene = None
     if model.config.mixer.kind == "ttt":  # map: predictions and the fitted scene in one run (streamed too)
         scene, preds = model.map(arr, ttt_steps=ttt_steps, mesh=mesh, stream_chunk=stream_chunk,
@@ -191,6 +300,36 @@ def reconstruct(model, images, *, mode: str = "crop", ttt_steps=INFER_TTT_STEPS,
     return Reconstruction({k: np.asarray(v)[0] for k, v in preds.items()}, frames, scene)
 
 
+def load_inputs(images, *, mode: str, fps: float, size: int, progress: bool, to: str | None = None,
+                patch: int = 14):
+    """(images [S, 3, H, W], frames) from paths (loaded as the demos do) or an array ([1,] S, 3, H, W).
+
+    to: a DiskArray file path; the images are written there (one at a time for paths, host memory
+    then holds one image) and the DiskArray is returned in place of the array.
+    """
+    if _is_paths(images):
+        if to is None:
+            return load_images(images, mode=mode, fps=fps, target=size, progress=progress)
+        from .data.preprocess import load_images_to
+
+        return load_images_to(images, to, mode=mode, fps=fps, target=size, progress=progress)
+    arr = np.asarray(images, np.float32)
+    arr = arr[0] if arr.ndim == 5 else arr
+    if to is None:
+        return arr, _as_frames(arr)
+    from .runtime import validate_images
+
+    validate_images(arr, patch)  # before anything is written
+    disk = store.DiskArray.create(to, arr.shape, np.float32)
+    disk.write(0, arr)
+    return disk, _as_frames(arr)
+
+
+def _is_paths(images) -> bool:
+    return isinstance(images, (str, os.PathLike)) or (isinstance(images, (list, tuple)) and bool(images)
+                                                       and isinstance(images[0], (str, os.PathLike)))
+
+
 def check_finite(preds: dict):
     """Refuse predictions with NaN/Inf (a damaged checkpoint or input) before anything is written."""
     bad = {k: int(np.size(v) - np.isfinite(v).sum()) for k, v in preds.items()
@@ -198,3 +337,24 @@ def check_finite(preds: dict):
     if bad:
         raise ValueError("the model's predictions are not finite (" + ", ".join(f"{k}: {n} NaN/Inf values"
                          for k, n in bad.items()) + "); the checkpoint or the input is broken, nothing was written")
+
+
+def _runs(idx, most: int = store.ROWS_PER_READ) -> list[tuple[int, int]]:
+    """Sorted view indices as [a, e) blocks of consecutive views, at most `most` long."""
+    out = []
+    for i in idx:
+        if out and out[-1][1] == i and i - out[-1][0] < most:
+            out[-1] = (out[-1][0], i + 1)
+        else:
+            out.append((i, i + 1))
+    return out
+
+
+def _percentile(conf, q: float) -> float:
+    """The q-th percentile of all views' confidences: exact in memory or up to PERCENTILE_VALUES values,
+    else over evenly spaced views that hold about that many."""
+    if not store.is_lazy(conf) or conf.size <= PERCENTILE_VALUES:
+        return float(np.percentile(np.asarray(conf), q))
+    per_view = conf.size // len(conf)
+    picks = np.linspace(0, len(conf) - 1, max(PERCENTILE_VALUES // per_view, 1)).round().astype(int)
+    return float(np.percentile(np.stack([conf[int(i)] for i in np.unique(picks)]), q))

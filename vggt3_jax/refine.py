@@ -161,10 +161,12 @@ def with_intrinsics(rec, K_orig):
         raise ValueError(f"intrinsics must be finite [3, 3] or [{len(rec.frames)}, 3, 3] with positive focal "
                          f"lengths; got shape {K_orig.shape}")
     K = np.stack([intrinsics_to_model(k, f) for k, f in zip(K_orig, rec.frames)])
-    return _with_cameras(rec, rec.extrinsic, K)
+    return with_cameras(rec, rec.extrinsic, K)
 
 
-def _with_cameras(rec, extrinsic, intrinsic):
+def with_cameras(rec, extrinsic, intrinsic):
+    """`rec` with these cameras ([S, 3, 4] camera-from-world, [S, 3, 3] at model size) and the outputs
+    that depend on them (pose encoding, points from depth) recomputed."""
     from .ops.geometry import extri_intri_to_pose_encoding, unproject_depth_map_to_point_map
 
     p = dict(rec.predictions)
@@ -245,7 +247,7 @@ def _result(rec, model, initial: dict, K_orig, ext):
         fx, fy, _, _ = model.cameras[i + 1].params
         sx, sy = rec.frames[i].scale_xy
         K_new[i, 0, 0], K_new[i, 1, 1] = fx / sx, fy / sy
-    out = _with_cameras(rec, _align(ext, ext_ref, refined) if refined else ext, K_new)
+    out = with_cameras(rec, _align(ext, ext_ref, refined) if refined else ext, K_new)
     report = RefineReport([names[i] for i in refined], [n for i, n in enumerate(names) if i not in refined],
                           inliers, model.num_points3D(), float(np.mean(before)) if before else float("nan"),
                           float(np.mean([e for *_, e in obs])) if obs else float("nan"))

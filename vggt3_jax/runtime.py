@@ -87,8 +87,13 @@ def _apply(graphdef, state, inp: Inputs, mode: str, opts: RunOptions):
 
 def validate_images(images, patch_size: int):
     """[S,3,H,W] or [B,S,3,H,W] float images in [0, 1] -> 5-D (host numpy or the caller's jax Array;
-    a 5-D jax.ShapeDtypeStruct is checked by shape and dtype only)."""
-    arr = images if isinstance(images, (jax.Array, jax.ShapeDtypeStruct)) else np.asarray(images)
+    a 5-D jax.ShapeDtypeStruct is checked by shape and dtype only; on-disk images, a `store.DiskArray`
+    [S,3,H,W] as `load_images_to` writes, become a `store.PaddedViews` read only when streamed)."""
+    from .store import DiskArray, PaddedViews
+
+    if isinstance(images, DiskArray):
+        images = PaddedViews(images, len(images))
+    arr = images if isinstance(images, (jax.Array, jax.ShapeDtypeStruct, PaddedViews)) else np.asarray(images)
     if arr.ndim == 4:
         arr = arr[None]
     if arr.ndim != 5 or arr.shape[2] != 3:
@@ -209,13 +214,15 @@ def mesh_scope(mesh):
     return jax.set_mesh(mesh) if mesh is not None else contextlib.nullcontext()
 
 
-def run(model, mode: str, images, *, mesh=None, stream_chunk=None, stats: dict | None = None, **kw):
+def run(model, mode: str, images, *, mesh=None, stream_chunk=None, stats: dict | None = None, sink=None, **kw):
     """One call of the network -> (predictions with padding dropped and `images`, extras).
 
     stream_chunk: views per device per streamed step, or "auto" (`budget.choose_chunk`: the largest that
     fits the device's free memory, or in memory when all fits; `memory_budget=` bytes overrides the free
     memory). stats (streaming): receives `peak_device_bytes`, the largest compiled memory analysis of any
-    step run, and `stream_chunk`, the minibatch used.
+    step run, and `stream_chunk`, the minibatch used. sink (`sink.OutputSink`, one scene): the dense
+    per-view outputs are written to it (as they are produced when streaming) and returned as its
+    DiskArrays; pose_enc stays in memory.
     """
     memory_budget = kw.pop("memory_budget", None)
     if stream_chunk == "auto" and kw.get("query_points") is not None:
@@ -231,12 +238,18 @@ def run(model, mode: str, images, *, mesh=None, stream_chunk=None, stats: dict |
     if stream_chunk is not None:
         from .streaming import stream
 
-        preds, extras = stream(model, mode, prep.inputs, stream_chunk, prep.opts, mesh, stats)
+        preds, extras = stream(model, mode, prep.inputs, stream_chunk, prep.opts, mesh, stats, sink)
     else:
+        inp = prep.inputs
+        if hasattr(inp.images, "disk"):  # on-disk images, run in memory: read them whole
+            inp = dataclasses.replace(inp, images=np.asarray(inp.images))
         with mesh_scope(mesh):
-            preds, extras = _apply(model.graphdef, model.placed_state(mesh), place(prep.inputs, mesh), mode, prep.opts)
+            preds, extras = _apply(model.graphdef, model.placed_state(mesh), place(inp, mesh), mode, prep.opts)
     s = prep.num_views
     preds = parallel.drop_padding(preds, s)
+    if sink is not None:
+        sink.put_all({k: v for k, v in parallel.gather(preds).items() if k != "pose_enc"})
+        preds = {k: v for k, v in preds.items() if k in ("pose_enc", "pose_enc_list")} | sink.arrays()
     if "layers" in extras:
         extras["layers"] = {i: t[:, :s] for i, t in extras["layers"].items()}
     if "cam_tokens" in extras:  # query: [mapping; query] tokens, the query part padded

@@ -27,6 +27,7 @@ from .ops import ttt
 from .ops.rope import patch_positions
 from .options import MixArgs, RunOptions
 from .runtime import mesh_scope
+from .store import PaddedViews, Spill
 
 
 @functools.partial(jax.jit, static_argnames=("fn", "graphdef", "static", "precision"))
@@ -102,48 +103,61 @@ def compiled_bytes(compiled) -> int:
     return int(m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes - m.alias_size_in_bytes)
 
 
-def stream(model, mode: str, inp, chunk: int, opts: RunOptions, mesh=None, stats: dict | None = None):
+def stream(model, mode: str, inp, chunk: int, opts: RunOptions, mesh=None, stats: dict | None = None,
+           sink=None):
     """(predictions, extras) of `forward(mode)` with views streamed `chunk` per device at a time.
 
-    inp: the runtime's padded host inputs (views a multiple of chunk × the mesh's views axis).
-    Outputs are host numpy arrays. stats (a dict) receives `peak_device_bytes`.
+    inp: the runtime's padded host inputs (views a multiple of chunk × the mesh's views axis; images
+    may be on disk, a `store.PaddedViews`). Outputs are host numpy arrays. stats (a dict) receives
+    `peak_device_bytes`. sink (a `sink.OutputSink`): the dense outputs go to it as each minibatch
+    leaves the device (they are not returned), and the tokens kept between layers to its scratch
+    folder, so host memory holds a few minibatches whatever the number of views.
     """
     cfg = model.config
     module = nnx.merge(model.graphdef, model.placed_state(mesh))
     agg = module.aggregator
     dev = _Device(mesh, cfg.matmul_precision, stats is not None)
-    images, mask = parallel.gather((inp.images, inp.view_mask))  # streaming keeps views on the host
+    host = Spill(None if sink is None else sink.scratch)
+    mask = parallel.gather(inp.view_mask)
+    images = inp.images if isinstance(inp.images, PaddedViews) else parallel.gather(inp.images)
     b, total, _, hh, ww = images.shape
     per_step = chunk * parallel.mesh_multiples(mesh)[1]
     spans = [(j, j + per_step) for j in range(0, total, per_step)]
     grid = (per_step, hh // cfg.patch_size, ww // cfg.patch_size, agg.patch_start_idx)
     pos = jax.device_put(np.asarray(patch_positions(*grid[1:])))
     first = mode != "query"
+    up = lambda h: dev.up(host.get(h))  # noqa: E731
     with mesh_scope(mesh):
-        tokens = [dev.down(dev.run(_embed, agg, dev.up(images[:, a:e]), static=(first and a == 0, opts.layout)))
-                  for a, e in spans]
+        tokens = [host.put(f"tokens{j}", dev.down(dev.run(_embed, agg, dev.up(images[:, a:e]),
+                                                          static=(first and a == 0, opts.layout))))
+                  for j, (a, e) in enumerate(spans)]
         kept, weights = {}, []
         for i in range(cfg.aggregator.depth):
             fblk, gblk = agg.frame_blocks[i], agg.global_blocks[i]
-            tokens = [dev.down(dev.run(frame_step, fblk, dev.up(t), pos, static=(opts,))) for t in tokens]
-            frame_out = tokens if i in agg.kept_layers else None
-            w = inp.fast_weights[i] if mode == "query" else _fit(dev, gblk, tokens, mask, spans, pos, grid, opts)
+            tokens = [host.put(f"tokens{j}", dev.down(dev.run(frame_step, fblk, up(t), pos, static=(opts,))))
+                      for j, t in enumerate(tokens)]
+            w = inp.fast_weights[i] if mode == "query" else _fit(dev, gblk, tokens, up, mask, spans, pos, grid, opts)
             weights.append(w)
-            tokens = [dev.down(dev.run(_apply, gblk, dev.up(t), pos, dev.up(mask[:, a:e]), w, static=(grid, opts)))
-                      for t, (a, e) in zip(tokens, spans)]
-            if frame_out is not None:
-                kept[i] = [np.concatenate([f, t], axis=-1) for f, t in zip(frame_out, tokens)]
-        preds, extras = _heads(dev, module, mode, kept, mask, spans, (hh, ww), opts, inp)
+            if i in agg.kept_layers:
+                kept[i] = []
+            for j, (t, (a, e)) in enumerate(zip(tokens, spans)):
+                frame_out = host.get(t)
+                out = dev.down(dev.run(_apply, gblk, dev.up(frame_out), pos, dev.up(mask[:, a:e]), w,
+                                       static=(grid, opts)))
+                if i in kept:  # the heads read [frame; global] of the kept layers
+                    kept[i].append(host.put(f"layer{i}_{j}", np.concatenate([frame_out, out], axis=-1)))
+                tokens[j] = host.put(f"tokens{j}", out)
+        preds, extras = _heads(dev, module, mode, kept, up, mask, spans, (hh, ww), opts, inp, sink)
     if mode == "map":
         extras["fast_weights"] = weights
     if opts.internals:
-        extras["layers"] = {i: np.concatenate(v, axis=1) for i, v in kept.items()}
+        extras["layers"] = {i: np.concatenate([host.get(h) for h in v], axis=1) for i, v in kept.items()}
     if stats is not None:
         stats["peak_device_bytes"] = dev.peak_bytes
     return preds, extras
 
 
-def _fit(dev, blk, tokens, mask, spans, pos, grid, opts):
+def _fit(dev, blk, tokens, up, mask, spans, pos, grid, opts):
     """FastWeightAttention.fit with G summed over the host minibatches (one pass per inner step)."""
     b = tokens[0].shape[0]
     attn = blk.attn
@@ -151,22 +165,22 @@ def _fit(dev, blk, tokens, mask, spans, pos, grid, opts):
     def grad_fn(w):
         g = None
         for t, (a, e) in zip(tokens, spans):
-            part = dev.run(_grad, blk, dev.up(t), pos, dev.up(mask[:, a:e]), w, static=(grid, opts))
+            part = dev.run(_grad, blk, up(t), pos, dev.up(mask[:, a:e]), w, static=(grid, opts))
             g = part if g is None else jax.tree.map(jnp.add, g, part)
         return g
 
     def update(w, g, ref):
         return dev.run(_update, attn, w, g, ref)
 
-    dtype = jnp.promote_types(tokens[0].dtype, jnp.float32)
+    dtype = jnp.promote_types(tokens[0].dtype, jnp.float32)  # tokens: arrays or DiskArrays, both have a dtype
     return attn.fit(grad_fn, b, dtype, opts.ttt_steps, update=update)
 
 
-def _heads(dev, module, mode, kept, mask, spans, hw, opts, inp):
+def _heads(dev, module, mode, kept, up, mask, spans, hw, opts, inp, sink):
     cfg = module.config
     preds, extras = {}, {}
     if cfg.camera_head:
-        cam = np.concatenate([c[:, :, 0] for c in kept[cfg.aggregator.depth - 1]], axis=1)
+        cam = np.concatenate([Spill.get(c)[:, :, 0] for c in kept[cfg.aggregator.depth - 1]], axis=1)
         cam_mask = mask
         if mode == "query":
             map_cam = np.asarray(inp.map_cam_tokens).astype(cam.dtype)
@@ -179,8 +193,14 @@ def _heads(dev, module, mode, kept, mask, spans, hw, opts, inp):
         preds["pose_enc_list"] = [p[:, s_map:] for p in out["pose_enc_list"]]
         if mode != "predict":
             extras["cam_tokens"] = cam
-    dense = [dev.down(dev.run(_dense, module, {i: dev.up(kept[i][j]) for i in kept}, static=(hw, opts)))
-             for j in range(len(spans))]
+    dense = []
+    for j, (a, _) in enumerate(spans):
+        d = dev.down(dev.run(_dense, module, {i: up(kept[i][j]) for i in kept}, static=(hw, opts)))
+        if sink is None:
+            dense.append(d)
+        else:  # straight to disk: nothing of it stays in memory
+            for k, v in d.items():
+                sink.put(k, a, v)
     for k in (dense[0] if dense else {}):
         preds[k] = np.concatenate([d[k] for d in dense], axis=1)
     return preds, extras

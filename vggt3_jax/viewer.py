@@ -1,12 +1,21 @@
-"""`infer.py view DIR`: a saved reconstruction in a viser web viewer on localhost (optional extra)."""
+"""`infer.py view DIR`: a saved reconstruction in a viser web viewer (optional extra `view`).
+
+The controls of the official VGGT viser demo: the confidence percentile, a frame filter, points from
+depth or the point head, point size, the input images on the camera frustums, and — for a folder
+written after bundle adjustment — the predicted or the refined cameras. Points are recomputed from
+the saved predictions whenever a control changes (at most MAX_POINTS are sent to the browser).
+"""
 
 from __future__ import annotations
 
-import json
-import os
+import dataclasses
+import socket
 import time
 
 import numpy as np
+
+MAX_POINTS = 2_000_000  # what a browser draws smoothly
+THUMB = 160  # longest side of the images drawn on the frustums
 
 
 def _wxyz(rot: np.ndarray) -> np.ndarray:
@@ -16,28 +25,101 @@ def _wxyz(rot: np.ndarray) -> np.ndarray:
     return np.array([w, x, y, z])
 
 
-def serve(folder: str, port: int = 8080):
-    import trimesh
+def _thumb(chw: np.ndarray) -> np.ndarray:
+    import cv2
+
+    img = (np.moveaxis(np.asarray(chw), 0, -1) * 255).round().astype(np.uint8)
+    s = THUMB / max(img.shape[:2])
+    return cv2.resize(img, (max(1, round(img.shape[1] * s)), max(1, round(img.shape[0] * s))),
+                      interpolation=cv2.INTER_AREA) if s < 1 else img
+
+
+class SceneView:
+    """The reconstruction(s), the GUI controls and the scene they draw on one viser server."""
+
+    def __init__(self, server, rec, predicted=None):
+        self.server, self.recs = server, {"bundle adjusted": rec, "predicted": predicted} if predicted else {"": rec}
+        names = ["all", *rec.names]
+        gui = server.gui
+        self.percentile = gui.add_slider("confidence percentile", 0, 99, 1, 50)
+        self.frames = gui.add_dropdown("points from frames", names, initial_value="all")
+        self.source = gui.add_dropdown("points from", ["depth", "pointmap"], initial_value="depth")
+        self.point_size = gui.add_slider("point size", 0.001, 0.05, 0.001, 0.005)
+        self.show_cameras = gui.add_checkbox("show cameras", True)
+        self.cameras = (gui.add_dropdown("cameras", list(self.recs), initial_value="bundle adjusted")
+                        if predicted else None)
+        self.centre = None
+        for control in (self.percentile, self.frames, self.source, self.cameras):
+            if control is not None:
+                control.on_update(lambda _: self.draw_points())
+        self.point_size.on_update(lambda _: self.draw_points())
+        self.show_cameras.on_update(lambda _: self.draw_cameras())
+        if self.cameras is not None:
+            self.cameras.on_update(lambda _: self.draw_cameras())
+        self.draw_points()
+        self.draw_cameras()
+
+    @property
+    def rec(self):
+        return self.recs[self.cameras.value if self.cameras is not None else ""]
+
+    def draw_points(self) -> int:
+        views = None if self.frames.value == "all" else [self.rec.names.index(self.frames.value)]
+        xyz, rgb = self.rec.points(float(self.percentile.value), self.source.value, max_points=MAX_POINTS,
+                                   views=views)  # a filtered frame: only that view is read
+        if self.centre is None:  # fixed at the first draw, so the view does not jump when filtering
+            self.centre = xyz.mean(0) if len(xyz) else np.zeros(3)
+        self.server.scene.add_point_cloud("/points", points=(xyz - self.centre).astype(np.float32), colors=rgb,
+                                          point_size=float(self.point_size.value))
+        return len(xyz)
+
+    def draw_cameras(self) -> None:
+        rec = self.rec
+        c2w = np.linalg.inv(np.concatenate([rec.extrinsic, np.tile([[[0, 0, 0, 1]]], (len(rec.frames), 1, 1))], 1))
+        h, w = rec.predictions["images"].shape[-2:]
+        for i, name in enumerate(rec.names):
+            K = rec.intrinsic[i]
+            self.server.scene.add_camera_frustum(
+                f"/cameras/{i:04d}", fov=float(2 * np.arctan(h / 2 / K[1, 1])), aspect=w / h, scale=0.05,
+                image=_thumb(rec.predictions["images"][i]), wxyz=_wxyz(c2w[i, :3, :3]),
+                position=c2w[i, :3, 3] - self.centre, visible=bool(self.show_cameras.value))
+
+
+def open_scene(folder: str):
+    """(reconstruction, the same with the predicted cameras when bundle adjustment refined them, or None)."""
+    from .reconstruction import Reconstruction
+    from .refine import with_cameras
+
+    rec = Reconstruction.open(folder)
+    if rec.cameras_before_ba is None:
+        return rec, None
+    return rec, dataclasses.replace(with_cameras(rec, *rec.cameras_before_ba), refine_report=None)
+
+
+def addresses(host: str, port: int) -> list[str]:
+    """The URLs a browser can open: the host itself, or this machine's names when bound to all interfaces."""
+    if host not in ("0.0.0.0", "::", ""):
+        return [f"http://{host}:{port}"]
+    names = [f"http://localhost:{port}", f"http://{socket.gethostname()}:{port}"]
+    try:
+        names.append(f"http://{socket.gethostbyname(socket.gethostname())}:{port}")
+    except OSError:
+        pass
+    return list(dict.fromkeys(names))
+
+
+def serve(folder: str, port: int = 8080, host: str = "127.0.0.1", block: bool = True):
+    """Serve `folder` (a saved reconstruction); returns (server, SceneView) when not blocking."""
     import viser
 
-    from .data.images import InputError
-
-    for name in ("points.ply", "cameras.json"):
-        if not os.path.isfile(os.path.join(folder, name)):
-            raise InputError(f"{folder}: no {name}; expected a folder written by `infer.py reconstruct`")
-    cloud = trimesh.load(os.path.join(folder, "points.ply"))
-    with open(os.path.join(folder, "cameras.json")) as f:
-        views = json.load(f)["views"]
-    server = viser.ViserServer(host="127.0.0.1", port=port)
-    pts = np.asarray(cloud.vertices, np.float32)
-    server.scene.add_point_cloud("/points", points=pts - pts.mean(0), colors=np.asarray(cloud.colors)[:, :3],
-                                 point_size=0.003)
-    for i, v in enumerate(views):
-        c2w, K = np.asarray(v["world_from_cam"]), np.asarray(v["intrinsic"])
-        h, w = v["original_size_hw"]
-        server.scene.add_camera_frustum(f"/cameras/{i:04d}", fov=2 * np.arctan(h / 2 / K[1, 1]), aspect=w / h,
-                                        scale=0.05, wxyz=_wxyz(c2w[:3, :3]), position=c2w[:3, 3] - pts.mean(0))
-    print(f"viewer at http://127.0.0.1:{port} ({len(pts):,} points, {len(views)} cameras); Ctrl-C stops it")
+    rec, predicted = open_scene(folder)
+    server = viser.ViserServer(host=host, port=port, verbose=False)
+    view = SceneView(server, rec, predicted)
+    port = server.get_port()  # the port bound (viser moves on when the one asked for is taken)
+    print(f"viewer at {' or '.join(addresses(host, port))} ({len(rec.frames)} cameras); Ctrl-C stops it",
+          flush=True)
+    if not block:
+        return server, view
     try:
         while True:
             time.sleep(1.0)
