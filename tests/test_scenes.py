@@ -11,7 +11,7 @@ from util import SHARED
 
 from vggt3_jax.data import converters
 from vggt3_jax.data.images import InputError
-from vggt3_jax.data.scenes import load_scene, write_scene
+from vggt3_jax.data.scenes import load_scene, open_scene, write_scene
 from vggt3_jax.data.synthetic import make_scene
 from vggt3_jax.eval import protocols
 
@@ -45,6 +45,26 @@ def test_write_load_round_trip(scene, tmp_path):
     np.testing.assert_array_equal(back.depth, scene.depth)
     np.testing.assert_allclose(back.K, scene.K)
     np.testing.assert_allclose(back.extrinsic, scene.extrinsic)
+
+
+def test_opening_a_scene_reads_no_image(scene, tmp_path):
+    write_scene(str(tmp_path / "s"), scene)
+    os.remove(tmp_path / "s" / "images" / "000.png")  # view 0 gone: opening still works (size from scene.json)
+    idx = open_scene(str(tmp_path / "s"))
+    assert idx.hw == (42, 56) and len(idx) == 6 and idx.view(1)[0].shape == (42, 56, 3)
+    with pytest.raises(InputError, match="000.png"):
+        idx.view(0)
+    meta = json.loads((tmp_path / "s" / "scene.json").read_text())
+    (tmp_path / "s" / "scene.json").write_text(json.dumps(dict(meta, image_size=[40, 56])))
+    with pytest.raises(InputError, match="view 1: image 56×42 differs"):  # a wrong size is caught at the read
+        open_scene(str(tmp_path / "s")).view(1)
+    (tmp_path / "s" / "scene.json").write_text(json.dumps(dict(meta, image_size=[42])))
+    with pytest.raises(InputError, match=r"image_size must be \[height, width\]"):
+        open_scene(str(tmp_path / "s"))
+    del meta["image_size"]  # scenes written before the field: the size from view 0's image
+    (tmp_path / "s" / "scene.json").write_text(json.dumps(meta))
+    with pytest.raises(InputError, match="000.png"):
+        open_scene(str(tmp_path / "s"))
 
 
 def test_loader_reports_bad_files(scene, tmp_path):

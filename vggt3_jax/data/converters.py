@@ -1,4 +1,5 @@
-"""Converters from public layouts to the scene format: COLMAP, TUM RGB-D, DTU/IDR projection matrices."""
+"""Converters from public layouts to the scene format: COLMAP (+ depth maps, MegaDepth), TUM RGB-D,
+DTU/IDR projection matrices (CO3Dv2: `co3d.py`)."""
 
 from __future__ import annotations
 
@@ -11,18 +12,23 @@ from .images import IMAGE_EXTS, InputError, read_image
 from .scenes import SceneData
 
 
-def from_colmap(sparse_dir: str, image_dir: str) -> SceneData:
-    """A COLMAP sparse model (read with pycolmap) and its images; no depth. Distortion is ignored
-    (the calibration matrix of each camera is used), so undistort the images first if it matters."""
+def from_colmap(sparse_dir: str, image_dir: str, depth_dir: str | None = None, depth_scale: float = 1.0,
+                depth_unit: str = "scene") -> SceneData:
+    """A COLMAP sparse model (read with pycolmap) and its images, with depth maps when `depth_dir` holds
+    one per image (`read_depth_map`: COLMAP's NAME.geometric.bin / .photometric.bin, .npy, 16-bit .png,
+    MegaDepth's .h5; values × depth_scale = depth along the optical axis). Distortion is ignored (each
+    camera's calibration matrix is used): give undistorted images (`colmap image_undistorter`)."""
     import pycolmap
 
     if not os.path.isdir(sparse_dir):
         raise InputError(f"{sparse_dir}: no such folder; expected a COLMAP sparse model (cameras/images.bin|txt)")
+    if depth_dir is not None and not os.path.isdir(depth_dir):
+        raise InputError(f"{depth_dir}: no such folder; expected the depth maps of the model's images")
     try:
         rec = pycolmap.Reconstruction(sparse_dir)
     except Exception as e:
         raise InputError(f"{sparse_dir}: not a readable COLMAP model ({e})") from None
-    names, images, Ks, exts = [], [], [], []
+    names, images, Ks, exts, depths = [], [], [], [], []
     for image_id in sorted(rec.images, key=lambda i: rec.images[i].name):
         im = rec.images[image_id]
         if not im.has_pose:
@@ -32,9 +38,74 @@ def from_colmap(sparse_dir: str, image_dir: str) -> SceneData:
         images.append(read_image(os.path.join(image_dir, im.name)))
         Ks.append(np.asarray(cam.calibration_matrix(), np.float64))
         exts.append(np.asarray(im.cam_from_world().matrix(), np.float64))
+        if depth_dir is not None:
+            d = read_depth_map(find_depth_map(depth_dir, im.name), depth_scale)
+            if d.shape != images[-1].shape[:2]:
+                raise InputError(f"{depth_dir}: the depth of {im.name} is {d.shape[1]}×{d.shape[0]}, its image "
+                                 f"{images[-1].shape[1]}×{images[-1].shape[0]}; expected the same size")
+            depths.append(d)
     if not names:
         raise InputError(f"{sparse_dir}: the model has no posed images")
-    return SceneData(names, np.stack(images), None, np.stack(Ks), np.stack(exts), "scene")
+    return SceneData(names, np.stack(images), np.stack(depths) if depths else None, np.stack(Ks), np.stack(exts),
+                     depth_unit)
+
+
+DEPTH_SUFFIXES = (".geometric.bin", ".photometric.bin", ".npy", ".png", ".h5")
+
+
+def find_depth_map(folder: str, image_name: str) -> str:
+    """The depth map of `image_name` in `folder`: NAME + suffix (COLMAP) or STEM + suffix."""
+    stem = os.path.splitext(image_name)[0]
+    for base in (image_name, stem):
+        for suffix in DEPTH_SUFFIXES:
+            path = os.path.join(folder, base + suffix)
+            if os.path.isfile(path):
+                return path
+    raise InputError(f"{folder}: no depth map for {image_name} (looked for {stem}{{{','.join(DEPTH_SUFFIXES)}}} "
+                     f"and {image_name}.geometric.bin)")
+
+
+def read_depth_map(path: str, scale: float = 1.0) -> np.ndarray:
+    """[H, W] float32 depth (0 where unknown) × scale, from COLMAP's dense .bin ("w&h&c&" then float32 in
+    column-major order), .npy, a 16-bit .png or an .h5 with a "depth" dataset (MegaDepth; needs h5py)."""
+    if path.endswith(".bin"):
+        with open(path, "rb") as f:
+            header = b""
+            while header.count(b"&") < 3:
+                ch = f.read(1)
+                if not ch:
+                    raise InputError(f"{path}: not a COLMAP depth map (no 'width&height&channels&' header)")
+                header += ch
+            w, h, c = (int(v) for v in header.split(b"&")[:3])
+            data = np.fromfile(f, np.float32)
+        if data.size != w * h * c:
+            raise InputError(f"{path}: {data.size} values for a {w}×{h}×{c} COLMAP depth map")
+        d = data.reshape((c, h, w))[0]  # column-major (w, h, c) == row-major (c, h, w)
+    elif path.endswith(".npy"):
+        d = np.load(path)
+    elif path.endswith(".h5"):
+        try:
+            import h5py
+        except ImportError:
+            raise InputError(f"{path}: reading MegaDepth .h5 depth needs h5py: pip install h5py") from None
+        with h5py.File(path, "r") as f:
+            d = np.asarray(f["depth"])
+    else:
+        d = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+        if d is None or d.dtype != np.uint16 or d.ndim != 2:
+            raise InputError(f"{path}: expected a 16-bit single-channel depth PNG")
+    d = np.asarray(d, np.float32) * np.float32(scale)
+    return np.where(np.isfinite(d) & (d > 0), d, 0).astype(np.float32)
+
+
+def from_megadepth(scene_dir: str) -> SceneData:
+    """A MegaDepth v1 scene: dense*/sparse (the undistorted COLMAP model), dense*/imgs, dense*/depths/*.h5
+    (metric up to the scene's scale). The first dense* reconstruction is read."""
+    dense = sorted(d for d in os.listdir(scene_dir) if d.startswith("dense")) if os.path.isdir(scene_dir) else []
+    if not dense:
+        raise InputError(f"{scene_dir}: no dense*/ folder; expected a MegaDepth scene (dense0/sparse, imgs, depths)")
+    root = os.path.join(scene_dir, dense[0])
+    return from_colmap(os.path.join(root, "sparse"), os.path.join(root, "imgs"), os.path.join(root, "depths"))
 
 
 def _read_list(path: str):

@@ -105,19 +105,63 @@ def load_images(paths, mode: str = "crop", fps: float = 1.0, target: int = TARGE
     Folders are read sorted by file name; videos are sampled at `fps`; non-image files in folders are
     skipped with a warning; any unreadable image is an InputError naming it.
     """
+    images, names, sources = [], [], []
+    for img, name, src in _decoded(paths, fps, progress):
+        images.append(img), names.append(name), sources.append(src)
+    return stack(images, unique_names(names, sources), sources, mode, target)
+
+
+def load_images_to(paths, path: str, mode: str = "crop", fps: float = 1.0, target: int = TARGET,
+                   progress: bool = False):
+    """`load_images` for any number of images: -> (a DiskArray [S, 3, H, W] at `path`, frames).
+
+    Each image is preprocessed as it is decoded and parked in a scratch file beside `path`; a second
+    pass pads mixed sizes as `stack` does. Host memory holds one image at a time.
+    """
+    from ..store import DiskArray
+
+    decoded = _decoded(paths, fps, progress)
+    scratch = path + ".parts"
+    os.makedirs(scratch, exist_ok=True)
+    try:
+        frames, names, sources = [], [], []
+        for i, (img, name, src) in enumerate(decoded):
+            out, off, scale = preprocess_one(img, mode, target)
+            np.save(os.path.join(scratch, f"{i}.npy"), out)
+            frames.append(Frame(name, src, img.shape[:2], off, scale)), names.append(name), sources.append(src)
+        hw = [np.load(os.path.join(scratch, f"{i}.npy"), mmap_mode="r").shape[:2] for i in range(len(frames))]
+        H, W = max(h for h, _ in hw), max(w for _, w in hw)
+        disk = DiskArray.create(path, (len(frames), 3, H, W), np.float32)
+        for i, (f, (h, w), name) in enumerate(zip(frames, hw, unique_names(names, sources))):
+            top, left = (H - h) // 2, (W - w) // 2
+            img = _pad_white(np.load(os.path.join(scratch, f"{i}.npy")), H, W, top, left)
+            disk.write(i, img.transpose(2, 0, 1)[None])
+            frames[i] = Frame(name, f.source, f.orig_hw, (f.offset_xy[0] + left, f.offset_xy[1] + top), f.scale_xy)
+    finally:
+        import shutil
+
+        shutil.rmtree(scratch, ignore_errors=True)
+    return disk, frames
+
+
+def _decoded(paths, fps: float, progress: bool):
+    """(RGB float image, name, source) of every input image and sampled video frame, in order (the
+    inputs are listed now, before anything is written beside them)."""
     from tqdm import tqdm
 
     from .images import VIDEO_EXTS, list_inputs, read_image, read_video
 
     files, _ = list_inputs(paths)
-    images, names, sources = [], [], []
-    for f in tqdm(files, desc="loading", unit="file", disable=not progress, leave=False):
-        if f.lower().endswith(VIDEO_EXTS):
-            for name, img in read_video(f, fps):
-                images.append(img), names.append(name), sources.append(f)
-        else:
-            images.append(read_image(f)), names.append(os.path.basename(f)), sources.append(f)
-    return stack(images, unique_names(names, sources), sources, mode, target)
+
+    def frames():
+        for f in tqdm(files, desc="loading", unit="file", disable=not progress, leave=False):
+            if f.lower().endswith(VIDEO_EXTS):
+                for name, img in read_video(f, fps):
+                    yield img, name, f
+            else:
+                yield read_image(f), os.path.basename(f), f
+
+    return frames()
 
 
 def unique_names(names: list[str], sources: list[str]) -> list[str]:

@@ -3,6 +3,7 @@
 A scene is a folder:
 
     scene.json          {"format": "vggt3-scene", "version": 1, "depth_unit": "m" | "scene",
+                         "image_size": [H, W] (optional: read from view 0's image when absent),
                          "views": [{"image": "images/000.png", "depth": "depth/000.npy" | null,
                                     "mask": "masks/000.png" | null, "K": 3×3, "cam_from_world": 3×4}, ...]}
     images/             RGB images (any format read_image reads)
@@ -80,41 +81,72 @@ def _read_depth(path: str, entry: dict, hw, where: str) -> np.ndarray:
 
 
 def load_scene(folder: str) -> SceneData:
-    meta_path = os.path.join(folder, "scene.json")
-    if not os.path.isfile(meta_path):
-        raise InputError(f"{folder}: no scene.json; expected a scene folder (see vggt3_jax/data/scenes.py)")
-    try:
-        with open(meta_path) as f:
-            meta = json.load(f)
-    except json.JSONDecodeError as e:
-        raise InputError(f"{meta_path}: not valid JSON ({e})") from None
-    if meta.get("format") != FORMAT or meta.get("version") != VERSION:
-        raise InputError(f"{meta_path}: expected format {FORMAT!r} version {VERSION}")
-    views = meta.get("views") or []
-    if not views:
-        raise InputError(f"{meta_path}: no views")
-    names, images, depths, masks, Ks, exts = [], [], [], [], [], []
-    for i, v in enumerate(views):
-        where = f"{meta_path} view {i}"
-        img = read_image(os.path.join(folder, v["image"]))
-        if images and img.shape != images[0].shape:
+    """Every view of a scene folder in memory (checked file by file; see the module docstring)."""
+    return open_scene(folder).load()
+
+
+class SceneIndex:
+    """A scene folder opened without reading its images: names, cameras and what each view has are
+    checked at once; `view(i)` reads one view's image, depth and mask (training reads only the views
+    it draws, so a process decodes only its share of a batch)."""
+
+    def __init__(self, folder: str):
+        meta_path = os.path.join(folder, "scene.json")
+        if not os.path.isfile(meta_path):
+            raise InputError(f"{folder}: no scene.json; expected a scene folder (see vggt3_jax/data/scenes.py)")
+        try:
+            with open(meta_path) as f:
+                meta = json.load(f)
+        except json.JSONDecodeError as e:
+            raise InputError(f"{meta_path}: not valid JSON ({e})") from None
+        if meta.get("format") != FORMAT or meta.get("version") != VERSION:
+            raise InputError(f"{meta_path}: expected format {FORMAT!r} version {VERSION}")
+        self.folder, self.meta_path, self.entries = folder, meta_path, meta.get("views") or []
+        if not self.entries:
+            raise InputError(f"{meta_path}: no views")
+        where = [f"{meta_path} view {i}" for i in range(len(self.entries))]
+        self.names = [os.path.basename(v["image"]) for v in self.entries]
+        self.K = np.stack([_matrix(v.get("K"), (3, 3), f"{w} K") for v, w in zip(self.entries, where)])
+        self.extrinsic = np.stack([_matrix(v.get("cam_from_world"), (3, 4), f"{w} cam_from_world")
+                                   for v, w in zip(self.entries, where)])
+        self.depth_unit = meta.get("depth_unit", "m")
+        for what in ("depth", "mask"):
+            n = sum(bool(v.get(what)) for v in self.entries)
+            if n and n != len(self.entries):
+                raise InputError(f"{meta_path}: {n} of {len(self.entries)} views have a {what}; give all or none")
+        self.has_depth, self.has_mask = bool(self.entries[0].get("depth")), bool(self.entries[0].get("mask"))
+        hw = meta.get("image_size")
+        if hw is not None and (len(hw) != 2 or not all(isinstance(x, int) and x > 0 for x in hw)):
+            raise InputError(f"{meta_path}: image_size must be [height, width] in pixels, got {hw}")
+        # the size from scene.json (opening a scene reads no image), else from view 0
+        self.hw = tuple(hw) if hw is not None else read_image(os.path.join(folder, self.entries[0]["image"])).shape[:2]
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def view(self, i: int):
+        """(image [H, W, 3] float32, depth [H, W] or None, mask [H, W] bool or None) of view i."""
+        v, where = self.entries[i], f"{self.meta_path} view {i}"
+        img = read_image(os.path.join(self.folder, v["image"]))
+        if img.shape[:2] != tuple(self.hw):
             raise InputError(f"{where}: image {img.shape[1]}×{img.shape[0]} differs from view 0's size")
-        names.append(os.path.basename(v["image"]))
-        images.append(img)
-        Ks.append(_matrix(v.get("K"), (3, 3), f"{where} K"))
-        exts.append(_matrix(v.get("cam_from_world"), (3, 4), f"{where} cam_from_world"))
-        if v.get("depth"):
-            depths.append(_read_depth(os.path.join(folder, v["depth"]), v, img.shape[:2], where))
-        if v.get("mask"):
-            m = cv2.imread(os.path.join(folder, v["mask"]), cv2.IMREAD_GRAYSCALE)
-            if m is None or m.shape != img.shape[:2]:
+        depth = _read_depth(os.path.join(self.folder, v["depth"]), v, self.hw, where) if self.has_depth else None
+        mask = None
+        if self.has_mask:
+            m = cv2.imread(os.path.join(self.folder, v["mask"]), cv2.IMREAD_GRAYSCALE)
+            if m is None or m.shape != tuple(self.hw):
                 raise InputError(f"{where}: mask {v['mask']} missing or not the image's size")
-            masks.append(m > 0)
-    for what, got in (("depth", depths), ("mask", masks)):
-        if got and len(got) != len(views):
-            raise InputError(f"{meta_path}: {len(got)} of {len(views)} views have a {what}; give all or none")
-    return SceneData(names, np.stack(images), np.stack(depths) if depths else None, np.stack(Ks), np.stack(exts),
-                     meta.get("depth_unit", "m"), np.stack(masks) if masks else None)
+            mask = m > 0
+        return img, depth, mask
+
+    def load(self) -> SceneData:
+        views = [self.view(i) for i in range(len(self))]
+        stack = lambda j: np.stack([v[j] for v in views]) if views[0][j] is not None else None  # noqa: E731
+        return SceneData(self.names, stack(0), stack(1), self.K, self.extrinsic, self.depth_unit, stack(2))
+
+
+def open_scene(folder: str) -> SceneIndex:
+    return SceneIndex(folder)
 
 
 def write_scene(folder: str, scene: SceneData) -> str:
@@ -138,5 +170,6 @@ def write_scene(folder: str, scene: SceneData) -> str:
                 v["mask"] = f"masks/{stem}.png"
             views.append(v)
         write_json(os.path.join(tmp, "scene.json"),
-                   {"format": FORMAT, "version": VERSION, "depth_unit": scene.depth_unit, "views": views})
+                   {"format": FORMAT, "version": VERSION, "depth_unit": scene.depth_unit,
+                    "image_size": list(scene.images.shape[1:3]), "views": views})
     return folder

@@ -1,7 +1,8 @@
 """`python eval.py`: score models on posed scenes; convert public layouts; generate synthetic scenes.
 
     python eval.py run SCENE [SCENE ...] --checkpoint CKPT [--views 24] [--output results/]
-    python eval.py convert colmap SPARSE_DIR IMAGE_DIR OUT | tum FOLDER OUT --fx .. | dtu FOLDER OUT
+    python eval.py convert colmap SPARSE_DIR OUT --images DIR [--depth DIR] | tum FOLDER OUT --fx .. |
+                           dtu FOLDER OUT | megadepth SCENE OUT | co3d CATEGORY OUT --sequence NAME
     python eval.py synthetic OUT_DIR --scenes 4 --views 24 --size 70
 """
 
@@ -15,7 +16,7 @@ import time
 import numpy as np
 
 from ..atomic import write_json
-from ..cli_common import add_run_args, parse_chunk, parse_mesh, parse_steps, run_command, with_mixer
+from ..cli_common import UsageError, add_run_args, parse_chunk, parse_mesh, parse_steps, run_command, with_mixer
 
 
 def _flat(d: dict, prefix: str = "") -> dict:
@@ -83,7 +84,17 @@ def cmd_convert(args) -> int:
     from vggt3_jax.data.scenes import write_scene
 
     if args.layout == "colmap":
-        scene = converters.from_colmap(args.src, args.images)
+        if not args.images:
+            raise UsageError("convert colmap needs --images (the folder of the model's images)")
+        scene = converters.from_colmap(args.src, args.images, args.depth, args.depth_scale)
+    elif args.layout == "megadepth":
+        scene = converters.from_megadepth(args.src)
+    elif args.layout == "co3d":
+        from vggt3_jax.data.co3d import from_co3d
+
+        if not args.sequence:
+            raise UsageError("convert co3d needs --sequence (a sequence name of the category)")
+        scene = from_co3d(args.src, args.sequence, every=args.every)
     elif args.layout == "tum":
         K = np.array([[args.fx, 0, args.cx], [0, args.fy, args.cy], [0, 0, 1]])
         scene = converters.from_tum(args.src, K, args.depth_factor, every=args.every)
@@ -114,14 +125,18 @@ def build_parser():
     r.add_argument("--views", type=int, default=None, help="use the first N views of each scene")
     r.add_argument("--output", default="eval_results")
     c = sub.add_parser("convert", help="public layouts -> the scene format")
-    c.add_argument("layout", choices=["colmap", "tum", "dtu"])
-    c.add_argument("src", help="COLMAP sparse folder / TUM sequence folder / DTU IDR scene folder")
+    c.add_argument("layout", choices=["colmap", "tum", "dtu", "megadepth", "co3d"])
+    c.add_argument("src", help="COLMAP sparse folder / TUM sequence folder / DTU IDR scene folder / MegaDepth "
+                               "scene folder (dense0/...) / CO3Dv2 category folder")
     c.add_argument("out")
     c.add_argument("--images", help="COLMAP: the image folder")
+    c.add_argument("--depth", help="COLMAP: a folder of depth maps, one per image (COLMAP .bin, .npy, 16-bit .png)")
+    c.add_argument("--depth-scale", type=float, default=1.0, help="COLMAP: depth = stored value × this")
+    c.add_argument("--sequence", help="CO3D: the sequence to convert")
     for k, v in (("fx", 517.3), ("fy", 516.5), ("cx", 318.6), ("cy", 255.3)):  # TUM fr1 defaults
         c.add_argument(f"--{k}", type=float, default=v)
     c.add_argument("--depth-factor", type=float, default=5000.0)
-    c.add_argument("--every", type=int, default=1, help="TUM: keep every k-th frame")
+    c.add_argument("--every", type=int, default=1, help="TUM, CO3D: keep every k-th frame")
     s = sub.add_parser("synthetic", help="procedural posed scenes with exact depth")
     s.add_argument("out")
     s.add_argument("--scenes", type=int, default=4)

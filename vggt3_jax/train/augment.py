@@ -51,7 +51,9 @@ def crop_resize(image, depth, valid, K, hw_out: tuple[int, int], box):
         img = _warp(image, m, (w, h), cv2.INTER_LINEAR)
     dep = _warp(depth, m, (w, h), cv2.INTER_NEAREST)
     val = _warp(valid.astype(np.uint8), m, (w, h), cv2.INTER_NEAREST).astype(bool)
-    return img, dep, val & (dep > 0), np.vstack([m, [0, 0, 1]]) @ np.asarray(K, np.float64)
+    # valid is not cut to dep > 0: a camera-only scene's pixels stay valid (zero depth; the losses skip
+    # depth ≤ 0) so its views still count for the camera loss and the scale normalisation
+    return img, dep, val, np.vstack([m, [0, 0, 1]]) @ np.asarray(K, np.float64)
 
 
 def _warp(a, m, size, interp):
