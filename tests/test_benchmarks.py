@@ -26,3 +26,14 @@ def test_vs_pytorch_says_why_it_skips(capsys, tmp_path):
 
     vs_pytorch.main(["--official", str(tmp_path)])
     assert capsys.readouterr().out.startswith("skipped: ")
+
+
+@pytest.mark.slow
+def test_train_step_benchmark_smoke_measures_the_step():
+    import math
+
+    import train_step
+
+    (row,) = train_step.main(["--smoke"])
+    assert row["config"] == "tiny_ttt" and 0 < row["trainable"] < row["params"]  # only global attention trains
+    assert row["flops"] > 0 and row["peak_bytes"] > 0 and row["seconds"] > 0 and math.isfinite(row["loss"])

@@ -20,23 +20,30 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _start(worker: str, args) -> list:
+    """Two processes of `worker` (PORT PROCESS_ID *args(i)) with their own device count and no test flags."""
+    port = str(_free_port())
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES")}
+    return [subprocess.Popen([sys.executable, os.path.join(HERE, worker), port, str(i), *args(i)], env=env,
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for i in range(2)]
+
+
+def _wait(procs, timeout: int) -> None:
+    logs = []
+    try:
+        for p in procs:
+            logs.append(p.communicate(timeout=timeout)[0])
+    finally:
+        for p in procs:
+            p.kill()
+    assert all(p.returncode == 0 for p in procs), "\n----\n".join(logs)[-4000:]
+
+
 @pytest.mark.slow
 def test_two_processes_equal_one(tmp_path):
     weights = assemble_weights("vggt3_tiny", str(tmp_path / "w.safetensors"))
     out = tmp_path / "out.npz"
-    port = str(_free_port())
-    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES")}
-    procs = [subprocess.Popen([sys.executable, os.path.join(HERE, "multihost_worker.py"), port, str(i), weights,
-                               str(out)], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-             for i in range(2)]
-    logs = []
-    try:
-        for p in procs:
-            logs.append(p.communicate(timeout=420)[0])
-    finally:
-        for p in procs:
-            p.kill()
-    assert all(p.returncode == 0 for p in procs), "\n----\n".join(logs[-2:])[-4000:]
+    _wait(_start("multihost_worker.py", lambda i: [weights, str(out)]), timeout=420)
 
     model = vggt3_jax.load_model(weights, progress=False)
     images = np.random.default_rng(0).uniform(size=(1, 13, 3, 28, 42)).astype(np.float32)
@@ -46,3 +53,34 @@ def test_two_processes_equal_one(tmp_path):
     for k in ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf"):
         assert rel_err(got[k], ref[k]) <= 1e-5, k
         assert rel_err(got[f"query_{k}"], query[k]) <= 1e-5, k
+
+
+@pytest.mark.slow
+def test_two_processes_train_as_one_and_each_reads_only_its_shard(tmp_path, monkeypatch):
+    """3 training steps on a 2×4 (data × views) mesh spread over two processes equal one process with
+    8 devices (losses and parameters), and each process decoded only its own collection's views."""
+    import collections
+    import json
+
+    from train_util import make_scenes, trainer
+
+    from vggt3_jax.data import scenes as scene_mod
+    from vggt3_jax.parallel import make_mesh
+    from vggt3_jax.train.loop import param_digest
+
+    scenes = make_scenes(tmp_path / "scenes")
+    ref = trainer(scenes, tmp_path / "ref", steps=3, save_every=0, mesh=make_mesh(views=4, data=2))  # caches covis
+    outs = [tmp_path / f"p{i}.json" for i in range(2)]
+    procs = _start("multihost_train_worker.py", lambda i: [str(tmp_path / "mh"), str(outs[i]), *scenes])
+    reads, real = [], scene_mod.read_image
+    monkeypatch.setattr(scene_mod, "read_image", lambda path: reads.append(
+        os.path.basename(os.path.dirname(os.path.dirname(path))) + "/" + os.path.basename(path)) or real(path))
+    _wait(procs, timeout=600)  # before the reference runs: a process starved of CPU past gloo's 30 s fails
+    history = ref.run(3, progress=False)
+    ref.close()
+    got = [json.loads(o.read_text()) for o in outs]
+    for g in got:
+        np.testing.assert_allclose(g["losses"], [h["total"] for h in history], rtol=1e-5)
+        assert abs(g["digest"] - param_digest(ref.train)) <= 1e-6 * param_digest(ref.train)
+    assert len(reads) == 3 * 2 * 4 and all(len(g["reads"]) == 3 * 4 for g in got)  # steps × collections × views
+    assert collections.Counter(got[0]["reads"] + got[1]["reads"]) == collections.Counter(reads)

@@ -1,6 +1,7 @@
 """Training: losses against hand values, loss goes down, frozen parameters stay, and a sharded step
 equals a single-device step (the end-to-end runs — resume after a kill, the CLI — are test_train_e2e.py)."""
 
+import dataclasses
 import json
 import os
 
@@ -11,6 +12,7 @@ import pytest
 from train_util import make_scenes
 from train_util import trainer as _trainer
 
+import vggt3_jax
 from vggt3_jax.data.synthetic import make_scene
 from vggt3_jax.parallel import make_mesh
 from vggt3_jax.train import losses
@@ -125,18 +127,57 @@ def test_mesh_flag():
         build_mesh("3x4")
 
 
-def test_prefetch_raises_the_producers_error():
-    """A producer that dies must not leave the training loop waiting forever (it once hung CI)."""
-    from vggt3_jax.train.data import prefetch
+def test_camera_covisibility_follows_the_viewing_directions():
+    """Without depth, co-visibility comes from the cameras: a camera sees itself, a neighbour sharing
+    its view sees most of it, one looking away sees none; on a synthetic room it ranks pairs as the
+    depth-based co-visibility does."""
+    from vggt3_jax.data.scenes import SceneData
+    from vggt3_jax.train.data import camera_covisibility, covisibility
 
-    def make(step):
-        if step == 2:
-            raise ValueError("bad scene at step 2")
-        return step
+    K = np.array([[30.0, 0, 14], [0, 30.0, 14], [0, 0, 1]])
 
-    got = []
-    with pytest.raises(ValueError, match="bad scene at step 2"):
-        for step, item in prefetch(make, 0, 5):
-            got.append(item)
-    assert got == [0, 1]
-    assert [s for s, _ in prefetch(lambda s: s, 3, 6)] == [3, 4, 5]
+    def look(yaw):  # cameras on a circle of radius 2 looking at the origin (yaw 0) or away (yaw π)
+        c, s = np.cos(yaw), np.sin(yaw)
+        R = np.array([[c, 0, -s], [0, 1, 0], [s, 0, c]])
+        return np.c_[R, [0.0, 0.0, 2.0]]
+    ext = np.stack([look(0.0), look(0.2), look(np.pi)])
+    ext[2, :, 3] = [0.0, 0.0, -2.0]  # where camera 0 is, facing away from the origin
+    sc = SceneData(["a", "b", "c"], np.zeros((3, 28, 28, 3), np.float32), None, np.stack([K] * 3), ext)
+    c = camera_covisibility(sc)
+    assert np.allclose(np.diag(c), 1) and c[0, 1] > 0.5 and c[0, 2] == 0 and c[2, 0] == 0
+    room = make_scene(4, 8, (28, 28))
+    by_depth, by_cams = covisibility(room), covisibility(dataclasses.replace(room, depth=None))
+    off = ~np.eye(8, dtype=bool)
+    assert np.corrcoef(by_depth[off], by_cams[off])[0, 1] > 0.5
+
+
+def test_scenes_without_depth_train_the_camera_loss_alone(scenes, tmp_path):
+    from vggt3_jax.data.scenes import load_scene, write_scene
+    from vggt3_jax.train.losses import total_loss
+
+    folder = write_scene(str(tmp_path / "cams"), dataclasses.replace(load_scene(scenes[0]), depth=None))
+    data = Batches([folder], views=4, batch=1, long_side=28)
+    assert data.camera_only == [folder]
+    batch = data(0)
+    assert (batch["depth"] == 0).all() and batch["valid"].any()
+    assert 0 <= batch["images"].min() <= batch["images"].max() <= 1
+    model = vggt3_jax.build_model("tiny_ttt")
+    _, terms = total_loss(model(batch["images"][0], ttt_steps=1), batch)
+    assert float(terms["camera"]) > 0 and np.isfinite(float(terms["total"]))
+    assert all(float(terms[k]) == 0 for k in terms if k.startswith(("depth_", "point_")))
+
+
+def test_a_block_of_the_batch_reads_only_its_views(scenes, monkeypatch):
+    """Batches.block (what each process builds on a mesh) is exactly that slice of the whole batch and
+    decodes only those views' files."""
+    from vggt3_jax.data import scenes as scene_mod
+
+    data = Batches(scenes, views=4, batch=4, long_side=28)
+    whole = data(3)
+    reads = []
+    real = scene_mod.read_image
+    monkeypatch.setattr(scene_mod, "read_image", lambda path: reads.append(path) or real(path))
+    part = data.block(3, slice(2, 4), slice(1, 3))
+    assert len(reads) == 4  # 2 collections × 2 views, nothing else
+    for k, v in whole.items():
+        np.testing.assert_array_equal(part[k], v[2:4, 1:3], err_msg=k)

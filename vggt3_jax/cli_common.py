@@ -74,8 +74,8 @@ def user_errors() -> tuple:
             ValueError, MemoryError)
 
 
-def run_command(fn, args, extra_errors: tuple = ()) -> int:
-    """fn(args) -> exit code, with the shared one-line error reporting."""
+def run_command(fn, args, extra_errors: tuple = (), interrupted: str = "nothing was written") -> int:
+    """fn(args) -> exit code, with the shared one-line error reporting (`interrupted`: what Ctrl-C left)."""
     from .atomic import install_interrupt_handler, raise_if_interrupted
 
     install_interrupt_handler()
@@ -88,9 +88,13 @@ def run_command(fn, args, extra_errors: tuple = ()) -> int:
             raise_if_interrupted()  # an interrupt some library swallowed still ends the run as one
             return code
     except KeyboardInterrupt:  # staged outputs were removed on the way up
-        print("interrupted: nothing was written", file=sys.stderr)
+        print(f"interrupted: {interrupted}", file=sys.stderr)
         sys.stdout.flush()
         sys.stderr.flush()
+        try:  # a library thread still unwinding (orbax's asyncio loop) once printed its traceback after the line
+            os.dup2(os.open(os.devnull, os.O_WRONLY), 2)
+        except OSError:
+            pass
         os._exit(130)  # not a normal exit: tearing down XLA's threads mid-compile can segfault (exit -11)
     except (*user_errors(), *extra_errors) as e:
         if os.environ.get("VGGT3_DEBUG"):

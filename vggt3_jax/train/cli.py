@@ -4,8 +4,8 @@
     python train.py --config vggt_1b --data scenes/ --workdir runs/1b --init vggt:VGGT-1B \
         --views 2:24 --images-per-device 48 --dtype bfloat16 --mesh 8x1
 
-A workdir with checkpoints resumes where it stopped (parameters, optimizer state, step; the data order
-is a function of the step). Metrics go to WORKDIR/metrics.jsonl.
+A workdir with checkpoints resumes where it stopped (parameters, optimizer state, step and the input
+pipeline's iterator). Metrics go to WORKDIR/metrics.jsonl.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import argparse
 import os
 import sys
 
-from ..cli_common import run_command
+from ..cli_common import UsageError, run_command
 
 
 def scene_folders(root: str) -> list[str]:
@@ -38,6 +38,16 @@ def _range(text: str, name: str, cast):
     except ValueError:
         raise ValueError(f"--{name} {text!r}: expected N or MIN:MAX") from None
     return lo, hi
+
+
+def _count(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = -1
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}")
+    return n
 
 
 def build_mesh(spec: str | None):
@@ -89,6 +99,10 @@ def build_parser():
     p.add_argument("--trainable", choices=["ttt", "all"], default=None,
                    help="ttt: global attention only (default with --init vggt*); all: everything (default scratch)")
     p.add_argument("--remat", default="nothing_saveable", help="jax.checkpoint_policies name, or none")
+    p.add_argument("--data-workers", type=_count, default=min(4, (os.cpu_count() or 1) // 4),
+                   help="worker processes decoding and augmenting images (grain); 0: in this process "
+                        "(default: a quarter of the CPUs, at most 4)")
+    p.add_argument("--data-threads", type=_count, default=2, help="threads reading ahead in each of those processes")
     p.add_argument("--save-every", type=int, default=100)
     p.add_argument("--keep", type=int, default=3)
     p.add_argument("--seed", type=int, default=0)
@@ -96,6 +110,12 @@ def build_parser():
                    help="multi-host: call jax.distributed.initialize() first (TPU pods, SLURM, "
                         "or JAX_COORDINATOR_* env)")
     p.add_argument("--export", help="write the final model here as a saved model")
+    p.add_argument("--eval", dest="eval_data", help="held-out scene folder(s) (like --data) scored with eval.py's "
+                                                    "protocols every --eval-every steps and at the end")
+    p.add_argument("--eval-every", type=int, default=500)
+    p.add_argument("--eval-views", type=int, default=None, help="first N views of each held-out scene")
+    p.add_argument("--tensorboard", action="store_true",
+                   help="also write TensorBoard event files to WORKDIR/tensorboard (pip install tensorboardX)")
     return p
 
 
@@ -107,7 +127,9 @@ def main(argv=None) -> int:
         import jax
 
         jax.distributed.initialize()
-    return run_command(_train, args, extra_errors=(NonFiniteLoss,))
+    kept = os.path.join(args.workdir, "checkpoints")
+    return run_command(_train, args, extra_errors=(NonFiniteLoss,),
+                       interrupted=f"the checkpoints saved in {kept} are kept; the same command resumes from the last")
 
 
 def _train(args) -> int:
@@ -121,7 +143,21 @@ def _train(args) -> int:
     model = init_model(args.init, args.config, args.seed, args.mixer).astype(args.dtype)
     mesh = build_mesh(args.mesh)
     data = make_batches(args, folders, model.config, mesh)
-    trainer = Trainer(model, data, args.workdir, cfg, save_every=args.save_every, keep=args.keep, mesh=mesh)
+    for folder in data.camera_only:
+        print(f"{folder}: no depth maps: it trains the camera loss only (co-visibility from its cameras)")
+    held_out = None
+    if args.eval_data:
+        from .monitor import HeldOut
+
+        held_out = HeldOut(scene_folders(args.eval_data), args.eval_views)
+    if args.tensorboard:
+        try:
+            import tensorboardX  # noqa: F401  (said before any step, not after the first)
+        except ImportError:
+            raise UsageError("--tensorboard needs tensorboardX: pip install 'vggt3-jax[tensorboard]'") from None
+    trainer = Trainer(model, data, args.workdir, cfg, save_every=args.save_every, keep=args.keep, mesh=mesh,
+                      evaluate=held_out, eval_every=args.eval_every, tensorboard=args.tensorboard,
+                      workers=args.data_workers, threads=args.data_threads)
     if trainer.restore():
         print(f"resuming from step {trainer.step}")
     history = trainer.run(args.steps)

@@ -1,26 +1,30 @@
-"""Training batches from scenes in the vggt3 scene format: co-visible collections, jitter, prefetch.
+"""Training batches from scenes in the vggt3 scene format: co-visible collections and jitter
+(read ahead by the grain input pipeline, `pipeline.py`).
 
 Every batch is a pure function of (seed, step), so a resumed run sees exactly the batches an
 uninterrupted run would have seen. Co-visibility between views (the share of view i's valid pixels
 whose depth, warped into view j, agrees with j's depth within 5 %) is computed once per scene and
-cached next to it (`covis.npy`).
+cached next to it (`covis.npy`). Scenes without depth (cameras only, or cameras + masks) train the
+camera loss alone: their depth is zero (so no depth or point term sees them) and their co-visibility
+comes from the cameras (`camera_covisibility`).
 """
 
 from __future__ import annotations
 
 import os
-from collections import deque
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
 from ..atomic import atomic_file
-from ..data.scenes import SceneData, load_scene
+from ..data.scenes import SceneData, open_scene
 from ..eval.protocols import unproject
 from .augment import check_shape_args, crop_box, crop_resize, sample_shape
 
 
 def covisibility(scene: SceneData, stride: int = 2, tol: float = 0.05) -> np.ndarray:
+    """[S, S]: share of view i's depth that view j sees at the same depth (cameras alone without depth)."""
+    if scene.depth is None:
+        return camera_covisibility(scene)
     s = len(scene.names)
     d = scene.depth[:, ::stride, ::stride]
     K = scene.K.copy()
@@ -44,13 +48,52 @@ def covisibility(scene: SceneData, stride: int = 2, tol: float = 0.05) -> np.nda
     return out
 
 
-def load_covis(folder: str, scene: SceneData) -> np.ndarray:
+def camera_covisibility(scene: SceneData, grid: int = 16) -> np.ndarray:
+    """[S, S] from the cameras alone: the share of view i's (masked) pixels, placed at the scene's
+    typical depth along their rays, that land inside view j in front of it, times the cosine between
+    the two viewing directions (0 past 90°: a surface is seldom seen from both sides). The typical depth is the
+    distance from the cameras' centres to the point nearest all their optical axes (where the cameras
+    look), or the median distance between centres when the axes are near parallel."""
+    s, (h, w) = len(scene.names), scene.images.shape[1:3]
+    R, t = scene.extrinsic[:, :, :3], scene.extrinsic[:, :, 3]
+    centres, axes = -np.einsum("sji,sj->si", R, t), R[:, 2]  # world-frame centres and viewing directions
+    depth = _typical_depth(centres, axes)
+    v, u = np.meshgrid((np.arange(grid) + 0.5) * h / grid, (np.arange(grid) + 0.5) * w / grid, indexing="ij")
+    out = np.eye(s)
+    for i in range(s):
+        keep = np.ones(u.shape, bool) if scene.masks is None else scene.masks[i][v.astype(int), u.astype(int)]
+        rays = np.linalg.inv(scene.K[i]) @ np.stack([u[keep], v[keep], np.ones(keep.sum())])
+        pts = (R[i].T @ (rays / np.linalg.norm(rays, axis=0) * depth[i] - t[i][:, None])).T
+        for j in range(s):
+            if i != j and len(pts):
+                cam = pts @ R[j].T + t[j]
+                uv = cam[:, :2] / np.maximum(cam[:, 2:], 1e-9) * scene.K[j, [0, 1], [0, 1]] + scene.K[j, :2, 2]
+                inside = np.mean((cam[:, 2] > 0) & (uv >= 0).all(1) & (uv[:, 0] < w) & (uv[:, 1] < h))
+                out[i, j] = inside * max(float(axes[i] @ axes[j]), 0.0)
+    return out
+
+
+def _typical_depth(centres: np.ndarray, axes: np.ndarray) -> np.ndarray:
+    """Per camera, the depth along its axis of the least-squares point nearest all optical axes (for a
+    camera that point is behind, and for parallel axes: the median distance between centres, or 1)."""
+    proj = np.eye(3) - axes[:, :, None] * axes[:, None, :]  # onto each axis's normal plane
+    A, b = proj.sum(0), np.einsum("sij,sj->i", proj, centres)
+    spread = np.linalg.norm(centres[:, None] - centres[None], axis=-1)
+    fallback = float(np.median(spread[spread > 0])) if (spread > 0).any() else 1.0
+    if len(centres) > 1 and np.linalg.cond(A) < 1e6:
+        d = np.einsum("si,si->s", np.linalg.solve(A, b) - centres, axes)
+        return np.where(d > 1e-6 * max(fallback, 1e-12), d, fallback)  # cameras facing away: the fallback
+    return np.full(len(centres), fallback)
+
+
+def load_covis(folder: str, scene) -> np.ndarray:
+    """The scene's cached covis.npy, else computed (reading every view once: a SceneIndex is loaded)."""
     path = os.path.join(folder, "covis.npy")
     if os.path.isfile(path):
         c = np.load(path)
         if c.shape == (len(scene.names),) * 2:
             return c
-    c = covisibility(scene)
+    c = covisibility(scene if isinstance(scene, SceneData) else scene.load())
     with atomic_file(path, "wb") as f:
         np.save(f, c)
     return c
@@ -72,7 +115,7 @@ def color_jitter(img: np.ndarray, rng, strength: float = 0.1) -> np.ndarray:
     gain = 1 + rng.uniform(-strength, strength, 3)
     mean = img.mean()
     contrast = 1 + rng.uniform(-strength, strength)
-    return np.clip((img - mean) * contrast + mean, 0, 1) * gain.clip(0, None)
+    return np.clip(((img - mean) * contrast + mean) * gain, 0, 1)  # clipped last: images stay in [0, 1]
 
 
 class Batches:
@@ -92,12 +135,13 @@ class Batches:
             raise ValueError("no training scenes")
         if views < 1 or (max_views is not None and max_views < views):
             raise ValueError(f"views: need 1 <= views <= max_views, got {views}, {max_views}")
-        self.scenes = [load_scene(f) for f in folders]
+        self.scenes = [open_scene(f) for f in folders]  # views are read when a batch draws them
         self.covis = [load_covis(f, s) for f, s in zip(folders, self.scenes)]
+        self.camera_only = [f for f, sc in zip(folders, self.scenes) if not sc.has_depth]  # camera loss alone
         self.views, self.batch, self.seed, self.jitter = views, batch, seed, jitter
         self.max_views, self.images_per_step, self.long_side = max_views, images_per_step, long_side
         self.aspect_range, self.patch, self.multiples = tuple(aspect_range), patch, tuple(multiples)
-        if long_side is None and len({sc.images.shape[1:3] for sc in self.scenes}) > 1:
+        if long_side is None and len({tuple(sc.hw) for sc in self.scenes}) > 1:
             raise ValueError("the scenes differ in image size: set long_side to resize them to one")
         if long_side is not None:
             check_shape_args(long_side, self.aspect_range, patch)
@@ -118,45 +162,39 @@ class Batches:
         return b, s, hw
 
     def __call__(self, step: int) -> dict:
-        rng = np.random.default_rng([self.seed, step])
-        b, s, hw = self.plan(rng)
-        items = [self._collection(rng, s, hw) for _ in range(b)]
+        return self.block(step)
+
+    def block(self, step: int, rows: slice = slice(None), cols: slice = slice(None)) -> dict:
+        """The collections `rows` × views `cols` of step's batch, reading only those views' files.
+
+        Every collection draws from its own (seed, step, c) stream and every view from (seed, step, c, v),
+        so a block is exactly that slice of the whole batch: a process builds only its devices' share.
+        """
+        b, s, hw = self.plan(np.random.default_rng([self.seed, step]))
+        items = [self._collection(step, c, s, hw, cols) for c in range(b)[rows]]
         return {k: np.stack([it[k] for it in items]) for k in items[0]}
 
-    def _collection(self, rng, s: int, hw) -> dict:
+    def _collection(self, step: int, c: int, s: int, hw, cols: slice) -> dict:
+        rng = np.random.default_rng([self.seed, step, c])
         k = int(rng.integers(len(self.scenes)))
         sc = self.scenes[k]
         idx = pick_views(self.covis[k], s, rng)
         mask = np.zeros(s, np.float32)
         mask[: len(idx)] = 1
         idx = idx + [idx[0]] * (s - len(idx))  # pad short scenes (masked)
-        views = [self._view(sc, i, rng, hw) for i in idx]
+        picked = list(range(s))[cols]
+        views = [self._view(sc, idx[v], np.random.default_rng([self.seed, step, c, v]), hw) for v in picked]
         out = {key: np.stack([v[j] for v in views]) for j, key in enumerate(("images", "depth", "valid", "intrinsic"))}
         out["images"] = np.moveaxis(out["images"], -1, 1)
-        return dict(out, extrinsic=sc.extrinsic[idx].astype(np.float32), view_mask=mask)
+        ext = sc.extrinsic[[idx[v] for v in picked]].astype(np.float32)
+        return dict(out, extrinsic=ext, view_mask=mask[cols])
 
     def _view(self, sc, i: int, rng, hw):
-        img, depth, valid, K = sc.images[i], sc.depth[i], sc.valid[i], sc.K[i]
+        img, depth, valid = sc.view(i)
+        valid = (np.ones(img.shape[:2], bool) if depth is None else depth > 0) & (True if valid is None else valid)
+        depth = np.zeros(img.shape[:2], np.float32) if depth is None else depth  # camera loss only
+        K = sc.K[i]
         if hw is not None:
             img, depth, valid, K = crop_resize(img, depth, valid, K, hw, crop_box(img.shape[:2], hw, rng))
         img = color_jitter(img, rng, self.jitter).astype(np.float32)
         return img, depth.astype(np.float32), valid, np.asarray(K, np.float32)
-
-
-def prefetch(make, start: int, stop: int, depth: int = 2):
-    """Yield (step, make(step)) for steps start..stop−1, produced `depth` ahead on a background thread.
-
-    Futures carry a producer's exception to the consumer, which raises it (a producer dying silently
-    once left the training loop waiting forever); a consumer that stops early cancels what is queued.
-    """
-    with ThreadPoolExecutor(1, thread_name_prefix="prefetch") as pool:
-        pending = deque(pool.submit(make, s) for s in range(start, min(start + depth, stop)))
-        try:
-            for step in range(start, stop):
-                item = pending.popleft().result()
-                if step + depth < stop:
-                    pending.append(pool.submit(make, step + depth))
-                yield step, item
-        finally:
-            for f in pending:
-                f.cancel()

@@ -1,12 +1,16 @@
-"""The training run: initialisation, orbax checkpoints (async, last K kept), exact resume, metrics JSONL."""
+"""The training run: initialisation, orbax checkpoints (async, last K kept) holding the parameters,
+the optimizer state and the input pipeline's iterator state (`pipeline.py`), exact resume, metrics
+(JSONL, optional TensorBoard) and held-out evaluation every `eval_every` steps (`monitor.py`)."""
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 import os
 import time
 
+import grain
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
@@ -15,10 +19,11 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from .. import parallel, runtime
-from ..atomic import atomic_file
+from ..atomic import atomic_file, raise_if_interrupted
 from ..checkpoints.load import load_model
 from ..model import Model, build_model
-from .data import Batches, prefetch
+from .data import Batches
+from .pipeline import Share, pipeline
 from .step import TrainConfig, make_step, optimizer, split
 
 
@@ -51,9 +56,14 @@ def init_model(init: str, config, seed: int = 0, mixer: str = "ttt") -> Model:
 
 class Trainer:
     def __init__(self, model: Model, data: Batches, workdir: str, cfg: TrainConfig, save_every: int = 100,
-                 keep: int = 3, mesh=None):
+                 keep: int = 3, mesh=None, evaluate=None, eval_every: int = 0, tensorboard: bool = False,
+                 workers: int = 0, threads: int = 2):
         self.model, self.data, self.cfg, self.workdir = model, data, cfg, os.path.abspath(workdir)
+        self.workers, self.threads = workers, threads  # the input pipeline's processes and threads
+        self.share = Share.of(mesh)  # the block of every batch this process reads
+        self._it, self._it_start = None, None  # the pipeline's iterator and the step it began at
         self.save_every = save_every  # 0: no checkpoints
+        self.evaluate, self.eval_every, self.tensorboard = evaluate, eval_every, tensorboard  # evaluate(Model) -> dict
         self.graphdef, self.train, self.frozen, self.rest = split(model.module, cfg.trainable)
         self.mesh = mesh
         need = parallel.mesh_multiples(mesh)
@@ -68,6 +78,7 @@ class Trainer:
         if mesh is not None:  # as the step returns it: otherwise the second step compiles the program again
             self.opt_state = parallel.replicate(self.opt_state, mesh)
         self.step_fn = make_step(self.graphdef, self.tx, cfg, mesh)
+        self._executables = {}  # batch shape -> compiled step (several processes only: `_executable`)
         self.step = 0
         # Synchronous saves on CPU meshes (fake devices in tests), asynchronous on GPU/TPU. The CI hang
         # first blamed on async saves was the test process exhausting vm.max_map_count (tests/conftest.py).
@@ -81,17 +92,27 @@ class Trainer:
         return {"train": self.train, "opt_state": self.opt_state}
 
     def restore(self, step: int | None = None) -> bool:
-        """Resume from the latest (or a given) checkpoint: parameters, optimizer state, step; data follows."""
+        """Resume from the latest (or a given) checkpoint: parameters, optimizer state, step and the data
+        iterator where it stopped (a different worker count restarts the pipeline at the step instead:
+        the same batches, as each is a function of the step)."""
         latest = self.ckpt.latest_step() if step is None else step
         if latest is None:
             return False
+        meta = self.ckpt.restore(latest, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
+        data = meta.get("data")
+        resumable = data is not None and data["workers"] == self.workers
+        self._open_data(data["start"] if resumable else int(meta["step"]))
         # restored where the live state is (replicated over the mesh), so the next step reuses the program
         abstract = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=a.sharding),
                                 self._state())
-        got = self.ckpt.restore(latest, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract),
-                                                                meta=ocp.args.JsonRestore()))
+        items = dict(state=ocp.args.StandardRestore(abstract))
+        if resumable:
+            items["data"] = grain.checkpoint.CheckpointRestore(self._it)
+        got = self.ckpt.restore(latest, args=ocp.args.Composite(**items))
         self.train, self.opt_state = got.state["train"], got.state["opt_state"]
-        self.step = int(got.meta["step"])
+        self.step = int(meta["step"])
+        if data is not None and not resumable and jax.process_index() == 0:
+            print(f"data workers {data['workers']} -> {self.workers}: the input pipeline restarts at step {self.step}")
         if os.path.isfile(self.metrics_path):  # drop log lines of steps after the checkpoint (a killed run)
             with open(self.metrics_path) as f:
                 lines = [ln for ln in f if ln.strip() and json.loads(ln)["step"] <= self.step]
@@ -102,49 +123,104 @@ class Trainer:
     def save(self, force: bool = False):
         if not self.save_every:
             return
+        meta, items = {"step": self.step}, {}
+        if self._it is not None:  # the iterator's state, one file per process (grain's orbax handler)
+            meta["data"] = {"start": self._it_start, "workers": self.workers}
+            items["data"] = grain.checkpoint.CheckpointSave(self._it)
         self.ckpt.save(self.step, args=ocp.args.Composite(state=ocp.args.StandardSave(self._state()),
-                                                          meta=ocp.args.JsonSave({"step": self.step})), force=force)
+                                                          meta=ocp.args.JsonSave(meta), **items), force=force)
+
+    def _open_data(self, start: int):
+        """The input pipeline's iterator over steps start, start+1, ... (this process's share)."""
+        self._close_data()
+        self._it = iter(pipeline(self.data, self.share, start, self.cfg.steps, workers=self.workers,
+                                 threads=self.threads))  # up to the schedule's end: no reading past it
+        self._it_start = start
+
+    def _next_batch(self) -> dict:
+        if self._it is None:
+            self._open_data(self.step)
+        # plain arrays: a worker's batch arrives in shared memory, which must not outlive this step
+        batch = {k: np.array(v) for k, v in next(self._it).items()}
+        got = int(batch.pop("_step"))
+        if got != self.step:
+            raise RuntimeError(f"the input pipeline is at step {got}, training at step {self.step}")
+        return batch
 
     def run(self, steps: int, progress: bool = True, log_every: int = 1) -> list[dict]:
         from tqdm import tqdm
 
+        from .monitor import Monitor
+
+        if steps > self.cfg.steps:
+            raise ValueError(f"run to step {steps}: the schedule (TrainConfig.steps) ends at {self.cfg.steps}")
         os.makedirs(self.workdir, exist_ok=True)
         history = []
         t0 = time.time()
         lead = jax.process_index() == 0  # one process writes the log and draws the bar
-        bar = tqdm(total=steps, initial=self.step, desc="training", disable=not (progress and lead))
-        with open(self.metrics_path, "a") if lead else open(os.devnull, "w") as log:
-            for step, batch in prefetch(self.data, self.step, steps):
-                with runtime.mesh_scope(self.mesh):
-                    self.train, self.opt_state, m = self.step_fn(self.train, self.opt_state, self.frozen, self.rest,
-                                                                 self._put(batch))
-                m = {k: float(v) for k, v in jax.device_get(m).items()}
-                bad = [k for k, v in m.items() if not math.isfinite(v)]
-                if bad:
-                    raise NonFiniteLoss(f"step {step}: non-finite {', '.join(bad)} (total {m['total']})")
-                self.step = step + 1
-                b, s = batch["images"].shape[:2]
-                m.update(step=self.step, lr=float(self.tx_lr(step)), images=b * s, views=s,
-                         images_per_s=b * s / max(time.time() - t0, 1e-9))
+        bar = tqdm(total=steps, initial=self.step, desc="training", unit="step", disable=not (progress and lead))
+        monitor = Monitor(self.workdir, self.tensorboard, lead)
+        try:
+            while self.step < steps:
+                raise_if_interrupted()  # a Ctrl-C a library swallowed (orbax's save, XLA) ends the run here
+                m = self._one_step(self.step, self._next_batch(), t0)
                 t0 = time.time()
                 history.append(m)
                 if self.step % log_every == 0:
-                    log.write(json.dumps(m) + "\n")
-                    log.flush()
+                    monitor.write(self.step, m)
+                if self.evaluate is not None and self.eval_every and (self.step % self.eval_every == 0
+                                                                      or self.step == steps):
+                    monitor.write(self.step, self.evaluate(self.current_model()), prefix="eval/")
                 self.save()
                 bar.update(1)
-                bar.set_postfix(loss=f"{m['total']:.4f}")
+                bar.set_postfix(loss=f"{m['total']:.4f}", img_s=f"{m['images_per_s']:.1f}")
+        except BaseException:  # an interrupt or error: the worker processes go now, not at exit
+            self._close_data()
+            raise
+        finally:
+            monitor.close()
         if self.save_every and self.ckpt.latest_step() != self.step:
             self.save(force=True)
         self.ckpt.wait_until_finished()
         bar.close()
         return history
 
+    def _one_step(self, step: int, batch: dict, t0: float) -> dict:
+        arrays = self._put(batch)
+        args = (self.train, self.opt_state, self.frozen, self.rest, arrays)
+        with runtime.mesh_scope(self.mesh):
+            self.train, self.opt_state, m = self._executable(args)(*args)
+        m = {k: float(v) for k, v in jax.device_get(m).items()}
+        bad = [k for k, v in m.items() if not math.isfinite(v)]
+        if bad:
+            raise NonFiniteLoss(f"step {step}: non-finite {', '.join(bad)} (total {m['total']})")
+        self.step = step + 1
+        b, s = arrays["images"].shape[:2]  # the global batch
+        m.update(lr=float(self.tx_lr(step)), images=b * s, views=s, images_per_s=b * s / max(time.time() - t0, 1e-9))
+        return dict(m, step=self.step)
+
+    def _executable(self, args):
+        """The jitted step; with several processes, compiled ahead for each batch shape, and then every
+        process waits for the others: compile times differ by more than the 30 s that CPU collectives
+        (gloo) give the others to arrive at the step's first psum."""
+        if jax.process_count() == 1:
+            return self.step_fn
+        key = tuple((k, v.shape, str(v.dtype)) for k, v in sorted(args[-1].items()))
+        if key not in self._executables:
+            self._executables[key] = self.step_fn.lower(*args).compile()
+            parallel.barrier(f"train-step-compiled-{len(self._executables)}")
+        return self._executables[key]
+
+    def current_model(self) -> Model:
+        """The weights being trained as a Model (on the default device), e.g. for evaluation."""
+        return Model(nnx.merge(self.graphdef, *parallel.gather((self.train, self.frozen, self.rest))))
+
     def _put(self, batch: dict) -> dict:
+        b, s = (int(v) for v in batch.pop("_global"))  # the global batch
         if self.mesh is None:
             return jax.device_put(batch)
-        spec = NamedSharding(self.mesh, P("data", "views"))
-        return {k: parallel.global_array(v, spec) for k, v in batch.items()}
+        spec = NamedSharding(self.mesh, P("data", "views"))  # each process hands over only its own block
+        return {k: jax.make_array_from_process_local_data(spec, v, (b, s, *v.shape[2:])) for k, v in batch.items()}
 
     def tx_lr(self, step: int) -> float:
         from .step import schedule
@@ -159,6 +235,13 @@ class Trainer:
     def close(self):
         self.ckpt.wait_until_finished()
         self.ckpt.close()
+        self._close_data()
+
+    def _close_data(self):
+        if self._it is not None:  # worker processes and their shared memory
+            self._it.close()
+            self._it = None
+            gc.collect()  # batches read ahead unlink their shared memory now (an interrupt exits with os._exit)
 
 
 def param_digest(tree) -> float:

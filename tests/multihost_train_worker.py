@@ -1,0 +1,36 @@
+"""One process of the two-process training test (tests/test_multihost.py): 4 fake CPU devices, gloo.
+
+usage: python multihost_train_worker.py PORT PROCESS_ID WORKDIR OUT.json SCENE...
+"""
+
+import json
+import os
+import sys
+
+os.environ["JAX_PLATFORMS"] = "cpu"
+os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
+
+import jax  # noqa: E402
+
+port, pid, workdir, out_path, scenes = sys.argv[1], int(sys.argv[2]), sys.argv[3], sys.argv[4], sys.argv[5:]
+jax.config.update("jax_cpu_collectives_implementation", "gloo")
+jax.distributed.initialize(coordinator_address=f"127.0.0.1:{port}", num_processes=2, process_id=pid,
+                           initialization_timeout=120)
+
+from train_util import trainer  # noqa: E402
+
+from vggt3_jax.data import scenes as scene_mod  # noqa: E402
+from vggt3_jax.parallel import make_mesh  # noqa: E402
+from vggt3_jax.train.loop import param_digest  # noqa: E402
+
+assert jax.device_count() == 8 and jax.local_device_count() == 4
+t = trainer(scenes, workdir, steps=3, save_every=0, mesh=make_mesh(views=4, data=2))
+reads, real = [], scene_mod.read_image
+scene_mod.read_image = lambda path: reads.append(os.path.basename(os.path.dirname(os.path.dirname(path)))
+                                                 + "/" + os.path.basename(path)) or real(path)
+history = t.run(3, progress=False)
+digest = param_digest(jax.tree.map(lambda a: a.addressable_data(0), t.train))  # replicated: any shard is all
+with open(out_path, "w") as f:
+    json.dump({"losses": [h["total"] for h in history], "digest": digest, "reads": reads}, f)
+t.close()
+jax.distributed.shutdown()

@@ -1,0 +1,82 @@
+"""What a training run reports: metrics.jsonl, TensorBoard event files, held-out evaluation.
+
+Every record is one JSON line with its `step` (training lines: the loss terms, lr, images/s; eval
+lines: `eval/<scene or mean>/<protocol>.<metric>`), and, with TensorBoard on, the same scalars in
+event files under `WORKDIR/tensorboard/` (tensorboardX, the `tensorboard` extra). Held-out scenes
+are scored with `eval.py`'s protocols (`vggt3_jax.eval.protocols.evaluate`) on the current weights.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+
+
+def flat(d: dict, prefix: str = "") -> dict:
+    """Nested metrics -> {"a.b": value} with numbers only."""
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(flat(v, f"{prefix}{k}."))
+        elif isinstance(v, (int, float, np.floating, np.integer)) and not isinstance(v, bool):
+            out[f"{prefix}{k}"] = float(v)
+    return out
+
+
+class Monitor:
+    """Append-only metrics (JSONL, and TensorBoard when asked) written by the lead process only."""
+
+    def __init__(self, workdir: str, tensorboard: bool = False, lead: bool = True):
+        self.lead, self.writer = lead, None
+        self.path = os.path.join(workdir, "metrics.jsonl")
+        self._log = open(self.path, "a") if lead else None
+        if tensorboard and lead:
+            try:
+                from tensorboardX import SummaryWriter
+            except ImportError:
+                raise ImportError("TensorBoard logging needs tensorboardX: pip install 'vggt3-jax[tensorboard]'") \
+                    from None
+            self.writer = SummaryWriter(os.path.join(workdir, "tensorboard"))
+
+    def write(self, step: int, scalars: dict, prefix: str = "") -> None:
+        if not self.lead:
+            return
+        rec = {f"{prefix}{k}": v for k, v in scalars.items()}
+        self._log.write(json.dumps({**rec, "step": step}) + "\n")
+        self._log.flush()
+        if self.writer is not None:
+            for k, v in rec.items():
+                self.writer.add_scalar(k if prefix else f"train/{k}", v, step)
+            self.writer.flush()
+
+    def close(self) -> None:
+        if self._log is not None:
+            self._log.close()
+        if self.writer is not None:
+            self.writer.close()
+
+
+class HeldOut:
+    """evaluate(model) -> {"<scene>/...": value, "mean/...": value} over held-out scene folders."""
+
+    def __init__(self, folders: list[str], views: int | None = None, ttt_steps: int = 2):
+        from ..data.scenes import load_scene
+
+        if not folders:
+            raise ValueError("no held-out scenes to evaluate")
+        self.scenes = {os.path.basename(os.path.normpath(f)): load_scene(f) for f in folders}
+        self.views, self.ttt_steps = views, ttt_steps
+
+    def __call__(self, model) -> dict:
+        from ..eval.protocols import evaluate
+
+        per = {name: flat(evaluate(model, sc, num_views=self.views, ttt_steps=self.ttt_steps, localization=False))
+               for name, sc in self.scenes.items()}
+        keys = sorted({k for r in per.values() for k in r})
+        mean = {k: float(np.mean([r[k] for r in per.values() if k in r])) for k in keys}
+        out = {f"mean/{k}": v for k, v in mean.items()}
+        if len(per) > 1:
+            out.update({f"{name}/{k}": v for name, r in per.items() for k, v in r.items()})
+        return out
