@@ -29,14 +29,15 @@ def _perturb(ext, deg, seed=0):
     return out
 
 
-def _rec(sc, ext, extra_blank_view=False):
+def _rec(sc, ext, extra_blank_view=False, scale=1.0):
     images = np.moveaxis(sc.images, -1, 1).astype(np.float32)
     depth, K = sc.depth.astype(np.float32), sc.K.astype(np.float32)
     if extra_blank_view:  # a view with nothing to match (a lens cap): must be dropped, not abort the run
         images = np.concatenate([images, np.full_like(images[:1], 0.5)])
         depth, K, ext = np.concatenate([depth, depth[:1]]), np.concatenate([K, K[:1]]), np.concatenate([ext, ext[:1]])
     s, _, h, w = images.shape
-    frames = [Frame(f"v{i}.png", "<array>", (h, w), (0.0, 0.0), (1.0, 1.0)) for i in range(s)]
+    orig_hw = (round(h * scale), round(w * scale))  # scale ≠ 1: original images larger than the model's
+    frames = [Frame(f"v{i}.png", "<array>", orig_hw, (0.0, 0.0), (scale, scale)) for i in range(s)]
     preds = {"images": images, "depth": depth[..., None], "depth_conf": np.ones((s, h, w), np.float32),
              "extrinsic": ext.astype(np.float32), "intrinsic": K}
     return refine.with_cameras(Reconstruction(preds, frames), preds["extrinsic"], K)
@@ -71,6 +72,59 @@ def test_bundle_adjustment_recovers_perturbed_cameras(scene):
                                np.asarray(refine.with_cameras(out, out.extrinsic, out.intrinsic)
                                           .predictions["world_points_from_depth"][1]), atol=1e-5)
     json.dumps(report.to_json(), allow_nan=False)
+
+
+def _true_tracker(sc):
+    """The track head of a perfect model: query pixels (centres at integers, as the head's) lifted with
+    the true depth and projected into every view; visible where in front, inside and not occluded."""
+    depth, K, ext = sc.depth.astype(np.float64), sc.K.astype(np.float64), sc.extrinsic
+    s, h, w = depth.shape
+    calls = []
+
+    def tracker(q, xy):
+        calls.append(q)
+        pts = matching.lift(depth[q], K[q], ext[q], xy + 0.5)
+        track, vis = [], []
+        for v in range(s):
+            p, z = matching.project(K[v], ext[v], pts)
+            u, r = np.clip(np.floor(p).astype(int), 0, [w - 1, h - 1]).T
+            inside = (z > 0) & (p >= 0).all(-1) & (p[:, 0] < w) & (p[:, 1] < h)
+            vis.append(inside & (np.abs(depth[v][r, u] - z) < 0.02 * z))
+            track.append(p - 0.5)
+        return np.stack(track), np.stack(vis).astype(np.float32)
+
+    tracker.calls = calls
+    return tracker
+
+
+def test_bundle_adjustment_from_tracks(scene):
+    """Track-head correspondences (here a perfect head's) through the whole refinement, with original
+    images twice the model's size: the pixel conventions and the model -> original mapping must hold."""
+    start = _perturb(scene.extrinsic, 3.0, seed=1)
+    rec = _rec(scene, start, scale=2.0)
+    tracker = _true_tracker(scene)
+    out = rec.refine(intrinsics=intrinsics_to_original(scene.K[0], rec.frames[0]), tracker=tracker, track_queries=4)
+    report = out.refine_report
+    assert tracker.calls == [0, 6, 13, 19] and report.source == "track head" and "(track head)" in report.lines()[0]
+    assert len(report.refined) == 20 and report.reproj_after_px < 0.01 and report.reproj_before_px > 1.0
+    before = _rot_errors(start, scene.extrinsic).mean()
+    after = _rot_errors(out.extrinsic, scene.extrinsic).mean()
+    assert before > 1.0 and after < 0.1 * before, (before, after)
+
+
+def test_track_correspondences_drop_what_the_geometry_refutes(scene):
+    """A head that sees everything everywhere (random tracks, vis = 1) yields no track at all: the
+    predicted geometry and the epipolar check refute every observation but the query's own."""
+    from vggt3_jax import tracks
+
+    rec = _rec(scene, scene.extrinsic)
+    rng = np.random.default_rng(0)
+    noise = lambda q, xy: (rng.uniform(0, 239, (20, len(xy), 2)), np.ones((20, len(xy))))  # noqa: E731
+    _, kps_m, found = tracks.correspondences(rec, noise, queries=2, max_points=200, thresh_px=24, epipolar_px=1)
+    assert len(found) < 5 and sum(map(len, kps_m)) < 10
+    _, kps_m, found = tracks.correspondences(rec, _true_tracker(scene), queries=2, max_points=200, thresh_px=24,
+                                             epipolar_px=1)
+    assert len(found) > 200 and all(len(t) >= 2 and len({v for v, _ in t}) == len(t) for t in found)
 
 
 def test_refine_without_matches_keeps_the_prediction(scene):

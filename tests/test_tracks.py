@@ -111,3 +111,29 @@ def test_linearized_models_have_no_track_head():
 
     assert ttt_config(vggt3_jax.preset("vggt_1b")).track_head is None
     assert vggt3_jax.preset("vggt3_1b").track_head is None and vggt3_jax.preset("vggt_1b").track_head is not None
+
+
+def test_model_tracker_puts_each_query_view_first(track_weights):
+    """Bundle adjustment's tracker: view q's points tracked by the model run with view q first, returned
+    in input order; the query view's own track is its query points."""
+    from vggt3_jax import tracks
+
+    model = vggt3_jax.load_model(track_weights, progress=False)
+    images = _case("s3_70x70")["images"][0].astype(np.float32)
+    xy = _case("s3_70x70")["query_points"][0]  # 8 points: the float32 smoke test's compiled shape
+    track, vis = tracks.model_tracker(model, images)(2, xy)
+    ref = model(images[[2, 0, 1]], query_points=xy)
+    np.testing.assert_array_equal(track[[2, 0, 1]], np.asarray(ref["track"])[0])
+    np.testing.assert_array_equal(vis[[2, 0, 1]], np.asarray(ref["vis"])[0])
+    np.testing.assert_allclose(track[2], xy, atol=1e-4)
+
+
+@pytest.mark.slow
+def test_refine_with_a_track_model_uses_its_tracks(track_weights):
+    """rec.refine(model) with a model that has a track head: its tracks are the correspondences (random
+    weights track nothing the geometry confirms, so the predicted cameras are kept, and say so)."""
+    model = vggt3_jax.load_model(track_weights, progress=False)
+    rec = vggt3_jax.reconstruct(model, _case("s3_70x70")["images"][0].astype(np.float32))
+    out = rec.refine(model)
+    assert out.refine_report.source == "track head"
+    assert out.refine_report.refined == [] or "(track head)" in out.refine_report.lines()[0]

@@ -142,7 +142,7 @@ def cmd_reconstruct(args) -> int:
             summary = vggt3_jax.reconstruct(model, files, output_dir=tmp, overwrite=True, **run).save(tmp, **save)
         summary["out_dir"] = os.path.abspath(args.output)
     else:
-        rec = _cameras(vggt3_jax.reconstruct(model, files, **run), args)
+        rec = _cameras(vggt3_jax.reconstruct(model, files, **run), args, model)
         summary = rec.save(args.output, overwrite=args.overwrite, **save)
     views = f"{summary['views']} view" + ("s" if summary["views"] != 1 else "")
     print(f"reconstructed {views} -> {summary['out_dir']}: {summary['points']:,} points kept "
@@ -173,14 +173,14 @@ def _known_intrinsics(args, frames):
     return from_focal(args.focal_px, frames) if args.focal_px is not None else None
 
 
-def _cameras(rec, args):
+def _cameras(rec, args, model):
     """--ba and known intrinsics: bundle adjustment (with the intrinsics fixed), or the intrinsics alone."""
     K = _known_intrinsics(args, rec.frames)
     if args.ba:
         if len(rec.frames) < 2:
             print("bundle adjustment needs at least 2 views: skipped")
             return rec if K is None else rec.with_intrinsics(K)
-        rec = rec.refine(intrinsics=K)
+        rec = rec.refine(model, intrinsics=K)  # the track head's tracks where the model has one
         for line in rec.refine_report.lines():
             print(line)
     elif K is not None:

@@ -47,6 +47,12 @@ def to_model(xy_orig, frame):
     return np.stack([xy_orig[:, 0] / sx + ox, xy_orig[:, 1] / sy + oy], -1)
 
 
+def to_original(xy_model, frame):
+    """Model-input coordinates -> original-image ones: x_orig = (x_model − offset)·scale."""
+    (sx, sy), (ox, oy) = frame.scale_xy, frame.offset_xy
+    return np.stack([(xy_model[:, 0] - ox) * sx, (xy_model[:, 1] - oy) * sy], -1)
+
+
 def lift(depth_hw, K, extrinsic, xy):
     """World points of points `xy` [n, 2] from the depth of the pixel they fall in, intrinsics and pose."""
     h, w = depth_hw.shape

@@ -52,11 +52,17 @@ class Reconstruction:
         raise InputError(f"{folder}: no predictions/ (with frames.json) or predictions.npz and frames.json; "
                          "expected a folder written by `infer.py reconstruct` or `Reconstruction.save`")
 
-    def refine(self, **kw) -> Reconstruction:
+    def refine(self, model=None, **kw) -> Reconstruction:
         """Bundle-adjusted cameras (pycolmap; `vggt3_jax.refine.refine` has the options, e.g. known
-        `intrinsics=` at the original size); the report is `.refine_report` and is saved with it."""
+        `intrinsics=` at the original size); the report is `.refine_report` and is saved with it.
+        model: the model that made `self`; if it has a track head (VGGT-1B), its tracks are the
+        correspondences (it runs again once per query view), else SIFT matches are."""
         from .refine import refine
 
+        if model is not None and model.config.track_head is not None and "tracker" not in kw:
+            from .tracks import model_tracker
+
+            kw["tracker"] = model_tracker(model, self.predictions["images"])
         out, report = refine(self, **kw)
         before = self.cameras_before_ba or (self.extrinsic, self.intrinsic)
         return dataclasses.replace(out, refine_report=report, cameras_before_ba=before)

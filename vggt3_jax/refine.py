@@ -2,7 +2,8 @@
 predicted geometry.
 
 Correspondences (vggt3_jax.matching): SIFT features matched across the views to compare, kept where
-a RANSAC epipolar geometry and the predicted depth agree; tracks join the matches across views. The
+a RANSAC epipolar geometry and the predicted depth agree; tracks join the matches across views. With a
+model that has a track head, its tracks replace SIFT (vggt3_jax.tracks), checked the same way. The
 largest group of views connected by tracks is adjusted; each 3-D point starts triangulated from the
 predicted cameras (or, for narrow baselines, lifted with the predicted depth). pycolmap's bundle
 adjustment (Cauchy loss, gauge fixed by two cameras) refines poses, focal lengths (unless fixed) and
@@ -33,6 +34,7 @@ class RefineReport:
     tracks: int
     reproj_before_px: float  # mean reprojection error of the kept observations, predicted cameras
     reproj_after_px: float  # the same observations after bundle adjustment
+    source: str = "SIFT"  # where the correspondences came from: "SIFT" or "track head"
 
     def to_json(self) -> dict:
         nan_free = lambda x: None if isinstance(x, float) and not np.isfinite(x) else x  # noqa: E731
@@ -42,8 +44,8 @@ class RefineReport:
         if not self.refined:
             return ["bundle adjustment: no view had enough matches consistent with the predicted geometry; "
                     "the predicted cameras are kept"]
-        out = [f"bundle adjustment: {len(self.refined)} views refined, {self.tracks} tracks, mean reprojection "
-               f"error {self.reproj_before_px:.2f} px -> {self.reproj_after_px:.2f} px"]
+        out = [f"bundle adjustment: {len(self.refined)} views refined, {self.tracks} tracks ({self.source}), "
+               f"mean reprojection error {self.reproj_before_px:.2f} px -> {self.reproj_after_px:.2f} px"]
         if self.dropped:
             out.append(f"  kept the predicted camera (too few inliers) for: {', '.join(self.dropped)}")
         return out
@@ -180,8 +182,11 @@ def with_cameras(rec, extrinsic, intrinsic):
 
 def refine(rec, *, intrinsics=None, fix_intrinsics: bool | None = None, max_features: int = 4096,
            max_pairs: int = 10, thresh_px: float | None = None, max_reproj_px: float | None = None,
-           min_inliers: int = 16):
+           min_inliers: int = 16, tracker=None, track_queries: int = 4, track_points: int = 512):
     """Bundle-adjusted cameras for `rec` -> (a new Reconstruction, RefineReport). See the module docstring.
+
+    tracker: correspondences from a track head (`tracks.model_tracker`) instead of SIFT: `track_points`
+    corners in each of `track_queries` query views, followed through every view (`vggt3_jax.tracks`).
 
     intrinsics: known K at the original image size ([3, 3] or [S, 3, 3]); they replace the predicted
     ones and stay fixed (fix_intrinsics defaults to True with them, False without).
@@ -201,14 +206,22 @@ def refine(rec, *, intrinsics=None, fix_intrinsics: bool | None = None, max_feat
     orig_side = max(max(f.orig_hw) for f in frames)
     max_reproj = max_reproj_px or max(2.0, 8.0 * orig_side / 1024)
     K, ext, depth = rec.intrinsic.astype(np.float64), rec.extrinsic.astype(np.float64), rec.depth.astype(np.float64)
-    kps, kps_m, tracks = correspondences(rec, max_features, max_pairs, thresh, max(1.0, orig_side / 1024))
+    epipolar = max(1.0, orig_side / 1024)
+    if tracker is None:
+        kps, kps_m, tracks = correspondences(rec, max_features, max_pairs, thresh, epipolar)
+    else:
+        from .tracks import correspondences as tracked
+
+        kps, kps_m, tracks = tracked(rec, tracker, queries=track_queries, max_points=track_points,
+                                     thresh_px=thresh, epipolar_px=epipolar)
+    source = "SIFT" if tracker is None else "track head"
     seen = np.bincount([v for t in tracks for v, _ in t], minlength=s)
     views = [i for i in range(s) if seen[i] >= min_inliers]
     for _ in range(2):  # keep the tracks' observations in those views, then their best-connected group
         tracks = [t for t in ([(v, k) for v, k in t if v in views] for t in tracks) if len(t) >= 2]
         views = largest_component(tracks, views)
     if len(views) < 2 or not tracks:
-        return rec, RefineReport([], names, dict.fromkeys(names, 0), 0, float("nan"), float("nan"))
+        return rec, RefineReport([], names, dict.fromkeys(names, 0), 0, float("nan"), float("nan"), source)
     # known intrinsics go into the adjustment exactly as given (original pixels, like the keypoints)
     K_orig = known if known is not None else np.stack([intrinsics_to_original(k, f) for k, f in zip(K, frames)])
     points = [_initial_point(t, kps, kps_m, depth, K, K_orig, ext, 4 * max_reproj) for t in tracks]
@@ -219,7 +232,7 @@ def refine(rec, *, intrinsics=None, fix_intrinsics: bool | None = None, max_feat
     for _ in range(2):  # adjust, drop what still reprojects badly, adjust again
         _adjust(model, not fix)
         _filter(model, max_reproj, min_inliers)
-    return _result(rec, model, dict(zip(ids, points)), K_orig, ext)
+    return _result(rec, model, dict(zip(ids, points)), K_orig, ext, source)
 
 
 def _initial_point(track, kps, kps_m, depth, K, K_orig, ext, max_err):
@@ -231,7 +244,7 @@ def _initial_point(track, kps, kps_m, depth, K, K_orig, ext, max_err):
     return np.median(np.stack([lift(depth[v], K[v], ext[v], kps_m[v][k][None])[0] for v, k in track]), 0)
 
 
-def _result(rec, model, initial: dict, K_orig, ext):
+def _result(rec, model, initial: dict, K_orig, ext, source: str):
     names = rec.names
     refined = sorted(i - 1 for i in model.reg_image_ids())
     obs = _observations(model)
@@ -250,5 +263,5 @@ def _result(rec, model, initial: dict, K_orig, ext):
     out = with_cameras(rec, _align(ext, ext_ref, refined) if refined else ext, K_new)
     report = RefineReport([names[i] for i in refined], [n for i, n in enumerate(names) if i not in refined],
                           inliers, model.num_points3D(), float(np.mean(before)) if before else float("nan"),
-                          float(np.mean([e for *_, e in obs])) if obs else float("nan"))
+                          float(np.mean([e for *_, e in obs])) if obs else float("nan"), source)
     return out, report
