@@ -2,33 +2,32 @@
 
 `infer.py`, `eval.py`, `train.py` and the console scripts (vggt3-infer, vggt3-eval, vggt3-train) all
 start here. This module imports nothing heavy, so an interrupt during the first seconds of imports
-also ends with one line and exit code 130 (a KeyboardInterrupt that an import swallows is remembered).
+also ends with one line and exit code 130.
 """
 
 import importlib
+import os
 import signal
 import sys
 
 COMMANDS = {"infer": "vggt3_jax.cli", "eval": "vggt3_jax.eval.cli", "train": "vggt3_jax.train.cli"}
 
 
+def _exit_interrupted(signum=None, frame=None):
+    print("interrupted: nothing was written", file=sys.stderr)
+    sys.stderr.flush()
+    os._exit(130)
+
+
 def run(command: str) -> int:
-    interrupted = []
-
-    def on_sigint(signum, frame):
-        interrupted.append(signum)
-        raise KeyboardInterrupt
-
-    default_hook = sys.unraisablehook
-    signal.signal(signal.SIGINT, on_sigint)
-    sys.unraisablehook = lambda info: None if issubclass(info.exc_type, KeyboardInterrupt) else default_hook(info)
+    # While the imports run nothing is written, so Ctrl-C ends the process at once, from the handler:
+    # a KeyboardInterrupt raised inside an extension's import (jaxlib's nanobind code) can escape as a
+    # C++ exception and abort the process (SIGABRT) instead.
+    signal.signal(signal.SIGINT, _exit_interrupted)
     try:
         main = importlib.import_module(COMMANDS[command]).main
-    except KeyboardInterrupt:
-        interrupted.append(signal.SIGINT)
-    if interrupted:
-        print("interrupted: nothing was written", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt:  # a SIGINT raised before the handler was installed
+        _exit_interrupted()
     return main()  # its run_command takes over SIGINT from here
 
 
