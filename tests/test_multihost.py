@@ -57,8 +57,9 @@ def test_two_processes_equal_one(tmp_path):
 
 @pytest.mark.slow
 def test_two_processes_train_as_one_and_each_reads_only_its_shard(tmp_path, monkeypatch):
-    """3 training steps on a 2×4 (data × views) mesh spread over two processes equal one process with
-    8 devices (losses and parameters), and each process decoded only its own collection's views."""
+    """3 training steps on a 2×4 (data × views) mesh spread over two processes, the third resumed from a
+    checkpoint both wrote (model, optimizer, each process's iterator state), equal one process with 8
+    devices (losses and parameters), and each process decoded only its own collection's views."""
     import collections
     import json
 
@@ -82,5 +83,10 @@ def test_two_processes_train_as_one_and_each_reads_only_its_shard(tmp_path, monk
     for g in got:
         np.testing.assert_allclose(g["losses"], [h["total"] for h in history], rtol=1e-5)
         assert abs(g["digest"] - param_digest(ref.train)) <= 1e-6 * param_digest(ref.train)
-    assert len(reads) == 3 * 2 * 4 and all(len(g["reads"]) == 3 * 4 for g in got)  # steps × collections × views
-    assert collections.Counter(got[0]["reads"] + got[1]["reads"]) == collections.Counter(reads)
+    assert len(reads) == 3 * 2 * 4  # steps × collections × views
+    # resumed at step 3 from its own iterator state, each process read its collection's 4 views, no more
+    assert all(len(g["reads"]) == 4 and len(g["first"]) in (8, 12) for g in got)  # 12: step 3 read ahead
+    assert collections.Counter(got[0]["reads"] + got[1]["reads"]) <= collections.Counter(reads)
+    assert set(sum((g["first"] + g["reads"] for g in got), [])) == set(reads)
+    data = sorted(f for f in os.listdir(tmp_path / "mh" / "checkpoints" / "2" / "data") if f.startswith("process"))
+    assert data == ["process_0-of-2.json", "process_1-of-2.json"], data  # one iterator state per process
