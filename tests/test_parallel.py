@@ -136,3 +136,25 @@ def test_mesh_errors(model):
         make_mesh(views=8, data=2)
     with pytest.raises(ValueError, match="batch 1 does not split"):
         model(_images(8), mesh=make_mesh(views=4, data=2))
+
+
+@pytest.mark.parametrize("mesh_shape", [None, (2, 2)], ids=["one-device", "2x2-mesh"])
+def test_streaming_host_offload_kinds_agree(model, mesh_shape):
+    """Tokens waiting in pinned host memory (the default where the backend has it, as XLA:CPU does)
+    or as numpy copies: the same outputs; a sink (disk spill) or a backend without it gets numpy."""
+    from vggt3_jax import runtime
+    from vggt3_jax.streaming import offload_kind
+
+    mesh = None if mesh_shape is None else make_mesh(views=mesh_shape[1], data=mesh_shape[0])
+    outs = {}
+    for kind in ("auto", "numpy"):
+        stats = {}
+        outs[kind], _ = runtime.run(model, "predict", _images(13, b=2), ttt_steps=2, stream_chunk=3, mesh=mesh,
+                                    host_offload=kind, stats=stats)
+        assert stats["host_offload"] == ("pinned_host" if kind == "auto" else "numpy")
+        _assert_same(outs[kind], _reference(model, 13, 2))
+    for k in KEYS:
+        np.testing.assert_array_equal(np.asarray(outs["auto"][k]), np.asarray(outs["numpy"][k]))
+    assert offload_kind(mesh, sink=object()) == "numpy"
+    with pytest.raises(ValueError, match="host_offload must be"):
+        offload_kind(mesh, requested="gpu")

@@ -222,9 +222,10 @@ def run(model, mode: str, images, *, mesh=None, stream_chunk=None, stats: dict |
     memory). stats (streaming): receives `peak_device_bytes`, the largest compiled memory analysis of any
     step run, and `stream_chunk`, the minibatch used. sink (`sink.OutputSink`, one scene): the dense
     per-view outputs are written to it (as they are produced when streaming) and returned as its
-    DiskArrays; pose_enc stays in memory.
+    DiskArrays; pose_enc stays in memory. host_offload (streaming): where the tokens wait between
+    passes, "auto" | "pinned_host" | "numpy" (`streaming.offload_kind`).
     """
-    memory_budget = kw.pop("memory_budget", None)
+    memory_budget, host_offload = kw.pop("memory_budget", None), kw.pop("host_offload", "auto")
     if stream_chunk == "auto" and kw.get("query_points") is not None:
         _track_inputs(model, mode, stream_chunk, kw["query_points"], validate_images(images, model.config.patch_size))
     if stream_chunk == "auto":
@@ -238,7 +239,7 @@ def run(model, mode: str, images, *, mesh=None, stream_chunk=None, stats: dict |
     if stream_chunk is not None:
         from .streaming import stream
 
-        preds, extras = stream(model, mode, prep.inputs, stream_chunk, prep.opts, mesh, stats, sink)
+        preds, extras = stream(model, mode, prep.inputs, stream_chunk, prep.opts, mesh, stats, sink, host_offload)
     else:
         inp = prep.inputs
         if hasattr(inp.images, "disk"):  # on-disk images, run in memory: read them whole

@@ -1,13 +1,16 @@
 """The same network run over host minibatches of views: VGG-T³ for N views beyond device memory.
 
 Per layer, views pass through the device(s) in minibatches while the tokens of all views wait in
-host memory. Every step is a module's own method (`Aggregator.embed`, `frame_step`, `global_grad`,
-`global_step`, `VGGT.camera`, `VGGT.dense`) jitted on that module's split state. The TTT fit is
-`FastWeightAttention.fit` with a gradient function that sums the minibatches' gradients (the fit
-is a sum over tokens), followed by one update; the apply is one more pass. Only the layers the
-heads read are kept, on the host, and every output leaves the device as it is produced. The last
-minibatch is padded with masked views (the runtime pads to a multiple of the minibatch), so every
-pass reuses one compiled shape. On a mesh, each device streams its own share of every minibatch.
+host memory: pinned host memory where the backend has it (`jax.device_put` to the `pinned_host`
+memory kind: the copy is asynchronous and each device's shard stays on its own host, so several
+processes never gather the tokens), else host numpy copies. Every step is a module's own method
+(`Aggregator.embed`, `frame_step`, `global_grad`, `global_step`, `VGGT.camera`, `VGGT.dense`) jitted
+on that module's split state. The TTT fit is `FastWeightAttention.fit` with a gradient function
+that sums the minibatches' gradients (the fit is a sum over tokens), followed by one update; the
+apply is one more pass. Only the layers the heads read are kept, and every output leaves the device
+as it is produced. The last minibatch is padded with masked views (the runtime pads to a multiple of
+the minibatch), so every pass reuses one compiled shape. On a mesh, each device streams its own
+share of every minibatch.
 """
 
 from __future__ import annotations
@@ -61,24 +64,49 @@ def _camera(module, cam, mask):
     return module.camera(cam, mask)
 
 
-def _dense(module, layers, hw, opts):
-    return module.dense(layers, hw, opts)
+def _dense(module, pairs, hw, opts):  # the heads read [frame; global] of each kept layer
+    return module.dense({i: jnp.concatenate(p, axis=-1) for i, p in pairs.items()}, hw, opts)
+
+
+def offload_kind(mesh, sink=None, requested: str = "auto") -> str:
+    """"pinned_host" where every device has that memory (and no sink spills to disk), else "numpy"."""
+    if requested not in ("auto", "pinned_host", "numpy"):
+        raise ValueError(f"host_offload must be 'auto', 'pinned_host' or 'numpy', got {requested!r}")
+    devices = jax.local_devices() if mesh is None else mesh.local_devices
+    pinned = sink is None and all("pinned_host" in {m.kind for m in d.addressable_memories()} for d in devices)
+    if requested == "pinned_host" and not pinned:
+        raise ValueError("host_offload='pinned_host': this backend has no pinned host memory"
+                         + (" (or an output sink spills the tokens to disk)" if sink is not None else ""))
+    return "pinned_host" if (pinned and requested != "numpy") else "numpy"
 
 
 class _Device:
     """Minibatch transfers (explicit, multi-host safe) and jitted module steps, with the peak device
     memory XLA assigns to any step run (compiled memory analysis) recorded in `peak_bytes`."""
 
-    def __init__(self, mesh, precision: str, measure: bool):
+    def __init__(self, mesh, precision: str, measure: bool, offload: str = "numpy"):
         self.mesh, self.precision, self.measure, self.peak_bytes = mesh, precision, measure, 0
+        self.offload = offload
         self.sharding = None if mesh is None else NamedSharding(mesh, P("data", "views"))
         self._compiled = {}
 
     def up(self, x):
+        if isinstance(x, jax.Array):  # kept in pinned host memory: back to device memory, same shards
+            return jax.device_put(x, x.sharding.with_memory_kind("device"))
         return jax.device_put(x) if self.sharding is None else parallel.global_array(x, self.sharding)
 
     def down(self, x):
         return parallel.gather(x)
+
+    def host(self, h) -> np.ndarray:
+        """A kept result as numpy (every process gets it whole)."""
+        return parallel.gather(self.up(h)) if isinstance(h, jax.Array) else np.asarray(h)
+
+    def keep(self, x):
+        """A device result the next passes need: to pinned host memory, or a host numpy copy."""
+        if self.offload == "pinned_host":
+            return jax.device_put(x, x.sharding.with_memory_kind("pinned_host"))
+        return self.down(x)
 
     def run(self, fn, module, *args, static=()):
         gd, st = nnx.split(module)
@@ -104,19 +132,21 @@ def compiled_bytes(compiled) -> int:
 
 
 def stream(model, mode: str, inp, chunk: int, opts: RunOptions, mesh=None, stats: dict | None = None,
-           sink=None):
+           sink=None, host_offload: str = "auto"):
     """(predictions, extras) of `forward(mode)` with views streamed `chunk` per device at a time.
 
     inp: the runtime's padded host inputs (views a multiple of chunk × the mesh's views axis; images
     may be on disk, a `store.PaddedViews`). Outputs are host numpy arrays. stats (a dict) receives
     `peak_device_bytes`. sink (a `sink.OutputSink`): the dense outputs go to it as each minibatch
     leaves the device (they are not returned), and the tokens kept between layers to its scratch
-    folder, so host memory holds a few minibatches whatever the number of views.
+    folder, so host memory holds a few minibatches whatever the number of views. host_offload: where
+    the tokens wait ("auto": `offload_kind`; stats receives `host_offload`, the one used).
     """
     cfg = model.config
     module = nnx.merge(model.graphdef, model.placed_state(mesh))
     agg = module.aggregator
-    dev = _Device(mesh, cfg.matmul_precision, stats is not None)
+    offload = offload_kind(mesh, sink, host_offload)
+    dev = _Device(mesh, cfg.matmul_precision, stats is not None, offload)
     host = Spill(None if sink is None else sink.scratch)
     mask = parallel.gather(inp.view_mask)
     images = inp.images if isinstance(inp.images, PaddedViews) else parallel.gather(inp.images)
@@ -126,34 +156,37 @@ def stream(model, mode: str, inp, chunk: int, opts: RunOptions, mesh=None, stats
     grid = (per_step, hh // cfg.patch_size, ww // cfg.patch_size, agg.patch_start_idx)
     pos = jax.device_put(np.asarray(patch_positions(*grid[1:])))
     first = mode != "query"
-    up = lambda h: dev.up(host.get(h))  # noqa: E731
+    up = lambda h: dev.up(h if isinstance(h, jax.Array) else host.get(h))  # noqa: E731
     with mesh_scope(mesh):
-        tokens = [host.put(f"tokens{j}", dev.down(dev.run(_embed, agg, dev.up(images[:, a:e]),
+        tokens = [host.put(f"tokens{j}", dev.keep(dev.run(_embed, agg, dev.up(images[:, a:e]),
                                                           static=(first and a == 0, opts.layout))))
                   for j, (a, e) in enumerate(spans)]
-        kept, weights = {}, []
+        kept, weights, cam = {}, [], []
         for i in range(cfg.aggregator.depth):
             fblk, gblk = agg.frame_blocks[i], agg.global_blocks[i]
-            tokens = [host.put(f"tokens{j}", dev.down(dev.run(frame_step, fblk, up(t), pos, static=(opts,))))
+            tokens = [host.put(f"tokens{j}", dev.keep(dev.run(frame_step, fblk, up(t), pos, static=(opts,))))
                       for j, t in enumerate(tokens)]
             w = inp.fast_weights[i] if mode == "query" else _fit(dev, gblk, tokens, up, mask, spans, pos, grid, opts)
             weights.append(w)
             if i in agg.kept_layers:
                 kept[i] = []
             for j, (t, (a, e)) in enumerate(zip(tokens, spans)):
-                frame_out = host.get(t)
-                out = dev.down(dev.run(_apply, gblk, dev.up(frame_out), pos, dev.up(mask[:, a:e]), w,
-                                       static=(grid, opts)))
-                if i in kept:  # the heads read [frame; global] of the kept layers
-                    kept[i].append(host.put(f"layer{i}_{j}", np.concatenate([frame_out, out], axis=-1)))
-                tokens[j] = host.put(f"tokens{j}", out)
-        preds, extras = _heads(dev, module, mode, kept, up, mask, spans, (hh, ww), opts, inp, sink)
+                x = up(t)
+                out = dev.run(_apply, gblk, x, pos, dev.up(mask[:, a:e]), w, static=(grid, opts))
+                out_h = dev.keep(out)
+                if i in kept:  # the heads read [frame; global] of the kept layers (own files when spilled)
+                    kept[i].append((host.put(f"layer{i}_{j}_frame", t), host.put(f"layer{i}_{j}_global", out_h)))
+                if i == cfg.aggregator.depth - 1:  # the camera head's [frame; global] camera tokens, small
+                    cam.append(dev.down(jnp.concatenate([x[:, :, 0], out[:, :, 0]], axis=-1)))
+                tokens[j] = host.put(f"tokens{j}", out_h)
+        preds, extras = _heads(dev, module, mode, kept, cam, up, mask, spans, (hh, ww), opts, inp, sink)
     if mode == "map":
         extras["fast_weights"] = weights
     if opts.internals:
-        extras["layers"] = {i: np.concatenate([host.get(h) for h in v], axis=1) for i, v in kept.items()}
+        extras["layers"] = {i: np.concatenate([np.concatenate([dev.host(f), dev.host(g)], -1) for f, g in v], axis=1)
+                            for i, v in kept.items()}
     if stats is not None:
-        stats["peak_device_bytes"] = dev.peak_bytes
+        stats["peak_device_bytes"], stats["host_offload"] = dev.peak_bytes, offload
     return preds, extras
 
 
@@ -176,11 +209,11 @@ def _fit(dev, blk, tokens, up, mask, spans, pos, grid, opts):
     return attn.fit(grad_fn, b, dtype, opts.ttt_steps, update=update)
 
 
-def _heads(dev, module, mode, kept, up, mask, spans, hw, opts, inp, sink):
+def _heads(dev, module, mode, kept, cam_parts, up, mask, spans, hw, opts, inp, sink):
     cfg = module.config
     preds, extras = {}, {}
     if cfg.camera_head:
-        cam = np.concatenate([Spill.get(c)[:, :, 0] for c in kept[cfg.aggregator.depth - 1]], axis=1)
+        cam = np.concatenate(cam_parts, axis=1)
         cam_mask = mask
         if mode == "query":
             map_cam = np.asarray(inp.map_cam_tokens).astype(cam.dtype)
@@ -195,7 +228,8 @@ def _heads(dev, module, mode, kept, up, mask, spans, hw, opts, inp, sink):
             extras["cam_tokens"] = cam
     dense = []
     for j, (a, _) in enumerate(spans):
-        d = dev.down(dev.run(_dense, module, {i: up(kept[i][j]) for i in kept}, static=(hw, opts)))
+        d = dev.down(dev.run(_dense, module, {i: (up(kept[i][j][0]), up(kept[i][j][1])) for i in kept},
+                             static=(hw, opts)))
         if sink is None:
             dense.append(d)
         else:  # straight to disk: nothing of it stays in memory
