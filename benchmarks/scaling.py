@@ -3,8 +3,9 @@
     python benchmarks/scaling.py                     # small preset, N = 8 ... 256, CPU-sized
     python benchmarks/scaling.py --views 8 16 32 64 128 256 512 1024 --config vggt_1b --size 518   # GPU
 
-Modes: ttt (in memory), ttt_stream (minibatches of --chunk views; tokens wait in pinned host memory
-where the backend has it), ttt_stream_numpy (the same with host numpy copies), softmax, softmax_entropy. Time is
+Modes: ttt (in memory), ttt_stream (minibatches of --chunk views, tokens kept where `host_offload="auto"`
+puts them), ttt_stream_pinned / ttt_stream_numpy (kept in pinned host memory / as numpy copies), softmax,
+softmax_entropy. Time is
 the median of --repeat runs after a warm-up (compilation excluded). Peak device memory is XLA's
 buffer assignment of the compiled program (arguments + outputs + temporaries), for streaming the
 largest streamed step. Fits time ∝ N^α over N ≥ --fit-from and writes a CSV and a PNG.
@@ -42,7 +43,8 @@ def _models(base):
     ttt = vggt3_jax.build_model(_ttt_cfg(base))
     softmax = vggt3_jax.build_model(base)
     entropy = vggt3_jax.build_model(base.replace(mixer=MixerConfig(kind="softmax_entropy")))
-    return {"ttt": ttt, "ttt_stream": ttt, "ttt_stream_numpy": ttt, "softmax": softmax, "softmax_entropy": entropy}
+    return {"ttt": ttt, "ttt_stream": ttt, "ttt_stream_pinned": ttt, "ttt_stream_numpy": ttt, "softmax": softmax,
+            "softmax_entropy": entropy}
 
 
 def _ttt_cfg(base):
@@ -55,7 +57,7 @@ def measure(mode: str, model, n: int, hw, args) -> dict:
     images = np.random.default_rng(n).uniform(size=(1, n, 3, *hw)).astype(np.float32)
     if mode.startswith("ttt_stream"):
         kw = dict(ttt_steps=args.ttt_steps, stream_chunk=min(args.chunk, n),
-                  host_offload="numpy" if mode == "ttt_stream_numpy" else "auto")
+                  host_offload={"ttt_stream_pinned": "pinned_host", "ttt_stream_numpy": "numpy"}.get(mode, "auto"))
         stats = {}
         # the largest compiled memory analysis over every step the streamed run really executed
         runtime.run(model, "predict", images, stats=stats, **kw)

@@ -141,7 +141,7 @@ def test_mesh_errors(model):
 @pytest.mark.parametrize("mesh_shape", [None, (2, 2)], ids=["one-device", "2x2-mesh"])
 def test_streaming_host_offload_kinds_agree(model, mesh_shape):
     """Tokens waiting in pinned host memory (the default where the backend has it, as XLA:CPU does)
-    or as numpy copies: the same outputs; a sink (disk spill) or a backend without it gets numpy."""
+    or as numpy copies: the same outputs; a sink (disk spill) gets numpy."""
     from vggt3_jax import runtime
     from vggt3_jax.streaming import offload_kind
 
@@ -156,5 +156,7 @@ def test_streaming_host_offload_kinds_agree(model, mesh_shape):
     for k in KEYS:
         np.testing.assert_array_equal(np.asarray(outs["auto"][k]), np.asarray(outs["numpy"][k]))
     assert offload_kind(mesh, sink=object()) == "numpy"
+    with pytest.raises(ValueError, match="an output sink spills the tokens to disk"):
+        offload_kind(mesh, sink=object(), requested="pinned_host")
     with pytest.raises(ValueError, match="host_offload must be"):
         offload_kind(mesh, requested="gpu")

@@ -69,7 +69,8 @@ def _dense(module, pairs, hw, opts):  # the heads read [frame; global] of each k
 
 
 def offload_kind(mesh, sink=None, requested: str = "auto") -> str:
-    """"pinned_host" where every device has that memory (and no sink spills to disk), else "numpy"."""
+    """Where the tokens wait: "pinned_host" where every device has that memory and no sink spills them
+    to disk, else "numpy" (forced either way by `requested`)."""
     if requested not in ("auto", "pinned_host", "numpy"):
         raise ValueError(f"host_offload must be 'auto', 'pinned_host' or 'numpy', got {requested!r}")
     devices = jax.local_devices() if mesh is None else mesh.local_devices
