@@ -24,7 +24,7 @@ from ..checkpoints.load import load_model
 from ..model import Model, build_model
 from .data import Batches
 from .pipeline import Share, pipeline
-from .step import TrainConfig, make_step, optimizer, split
+from .step import TrainConfig, shared_step, split
 
 
 class NonFiniteLoss(RuntimeError):
@@ -73,11 +73,10 @@ class Trainer:
         if mesh is not None:  # parameters replicated over the mesh; batches sharded in `_put`
             self.train, self.frozen, self.rest = (parallel.replicate(t, mesh) for t in
                                                   (self.train, self.frozen, self.rest))
-        self.tx = optimizer(cfg, data.nominal_images)
+        self.tx, self.step_fn = shared_step(self.graphdef, cfg, data.nominal_images, mesh is not None)
         self.opt_state = self.tx.init(self.train)
         if mesh is not None:  # as the step returns it: otherwise the second step compiles the program again
             self.opt_state = parallel.replicate(self.opt_state, mesh)
-        self.step_fn = make_step(self.graphdef, self.tx, cfg, mesh)
         self._executables = {}  # batch shape -> compiled step (several processes only: `_executable`)
         self.step = 0
         # Synchronous saves on CPU meshes (fake devices in tests), asynchronous on GPU/TPU. The CI hang

@@ -66,15 +66,24 @@ def _norm(tree):
     return jnp.sqrt(sum(jnp.sum(jnp.square(x.astype(jnp.float32))) for x in jax.tree.leaves(tree)))
 
 
-def make_step(graphdef, tx, cfg: TrainConfig, mesh=None):
+@functools.lru_cache(maxsize=4)
+def shared_step(graphdef, cfg: TrainConfig, images_per_step: int, sharded: bool):
+    """(tx, step) for this network, schedule and layout, one per process: every Trainer built alike (a
+    resumed run, the tests' several trainers) reuses the traced and compiled step instead of tracing it
+    again and reloading it from the compilation cache (~25 s for the tiny test model on CPU)."""
+    tx = optimizer(cfg, images_per_step)
+    return tx, make_step(graphdef, tx, cfg, sharded)
+
+
+def make_step(graphdef, tx, cfg: TrainConfig, sharded: bool = False):
     """step(train, opt_state, frozen, rest, batch) -> (train, opt_state, metrics); frozen/rest unchanged.
 
     The loss reads the runtime's own `forward` (the inference network, precision policy included).
-    With `mesh`, call the step under `jax.set_mesh(mesh)` (`Trainer` does): the batch is sharded over
+    sharded (on a mesh): call it under `jax.set_mesh(mesh)` (`Trainer` does): the batch is sharded over
     (data, views) and the TTT fit runs per device with a psum of its fast-weight gradients, exactly as
     in sharded inference; parameters stay replicated.
     """
-    opts = RunOptions(ttt_steps=cfg.ttt_steps, remat=cfg.remat, layout=parallel.Layout() if mesh else None)
+    opts = RunOptions(ttt_steps=cfg.ttt_steps, remat=cfg.remat, layout=parallel.Layout() if sharded else None)
 
     def loss_fn(train, frozen, rest, batch):
         module = nnx.merge(graphdef, train, frozen, rest)
