@@ -64,6 +64,11 @@ def _camera(module, cam, mask):
     return module.camera(cam, mask)
 
 
+@jax.jit  # jitted, not eager: an eager slice transfers its indices to the device
+def _camera_tokens(frame_out, global_out):
+    return jnp.concatenate([frame_out[:, :, 0], global_out[:, :, 0]], axis=-1)
+
+
 def _dense(module, pairs, hw, opts):  # the heads read [frame; global] of each kept layer
     return module.dense({i: jnp.concatenate(p, axis=-1) for i, p in pairs.items()}, hw, opts)
 
@@ -178,7 +183,7 @@ def stream(model, mode: str, inp, chunk: int, opts: RunOptions, mesh=None, stats
                 if i in kept:  # the heads read [frame; global] of the kept layers (own files when spilled)
                     kept[i].append((host.put(f"layer{i}_{j}_frame", t), host.put(f"layer{i}_{j}_global", out_h)))
                 if i == cfg.aggregator.depth - 1:  # the camera head's [frame; global] camera tokens, small
-                    cam.append(dev.down(jnp.concatenate([x[:, :, 0], out[:, :, 0]], axis=-1)))
+                    cam.append(dev.down(_camera_tokens(x, out)))
                 tokens[j] = host.put(f"tokens{j}", out_h)
         preds, extras = _heads(dev, module, mode, kept, cam, up, mask, spans, (hh, ww), opts, inp, sink)
     if mode == "map":
