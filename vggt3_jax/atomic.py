@@ -26,11 +26,35 @@ def raise_if_interrupted():
         raise KeyboardInterrupt
 
 
+_STDERR: list = []  # the real stderr's file descriptor once quiet_stderr has pointed fd 2 at /dev/null
+
+
+def quiet_stderr():
+    """Point fd 2 at /dev/null, keeping the real one for `interrupted_line`."""
+    if not _STDERR:
+        try:
+            sys.stderr.flush()
+            _STDERR.append(os.dup(2))
+            os.dup2(os.open(os.devnull, os.O_WRONLY), 2)
+        except OSError:
+            pass
+
+
+def interrupted_line(text: str):
+    """The one line an interrupted command prints, on the real stderr."""
+    sys.stdout.flush()
+    if _STDERR:
+        os.write(_STDERR[0], (text + "\n").encode())
+    else:
+        print(text, file=sys.stderr, flush=True)
+
+
 def install_interrupt_handler():
     """SIGINT sets INTERRUPTED and raises; a KeyboardInterrupt Python could only report as "ignored"
     (raised in a gc callback) stays silent: the flag ends the run with the one line the CLIs print."""
     def handler(signum, frame):
         INTERRUPTED.set()
+        quiet_stderr()  # library threads unwinding from here (orbax's asyncio loop) print tracebacks
         raise KeyboardInterrupt
 
     default_hook = sys.unraisablehook

@@ -76,7 +76,7 @@ def user_errors() -> tuple:
 
 def run_command(fn, args, extra_errors: tuple = (), interrupted: str = "nothing was written") -> int:
     """fn(args) -> exit code, with the shared one-line error reporting (`interrupted`: what Ctrl-C left)."""
-    from .atomic import install_interrupt_handler, raise_if_interrupted
+    from .atomic import INTERRUPTED, install_interrupt_handler, raise_if_interrupted
 
     install_interrupt_handler()
     fmt = warnings.formatwarning
@@ -88,18 +88,25 @@ def run_command(fn, args, extra_errors: tuple = (), interrupted: str = "nothing 
             raise_if_interrupted()  # an interrupt some library swallowed still ends the run as one
             return code
     except KeyboardInterrupt:  # staged outputs were removed on the way up
-        print(f"interrupted: {interrupted}", file=sys.stderr)
-        sys.stdout.flush()
-        sys.stderr.flush()
-        try:  # a library thread still unwinding (orbax's asyncio loop) once printed its traceback after the line
-            os.dup2(os.open(os.devnull, os.O_WRONLY), 2)
-        except OSError:
-            pass
-        os._exit(130)  # not a normal exit: tearing down XLA's threads mid-compile can segfault (exit -11)
+        _exit_interrupted(interrupted)
     except (*user_errors(), *extra_errors) as e:
+        if INTERRUPTED.is_set():  # a library turned the interrupt into an error of its own
+            _exit_interrupted(interrupted)
         if os.environ.get("VGGT3_DEBUG"):
             raise
         print("error: " + "; ".join(line.strip() for line in str(e).splitlines() if line.strip()), file=sys.stderr)
         return 2
+    except BaseException:
+        if INTERRUPTED.is_set():  # e.g. orbax's restore thread, interrupted mid-read, raised its own error
+            _exit_interrupted(interrupted)
+        raise
     finally:
         warnings.formatwarning = fmt
+
+
+def _exit_interrupted(what: str):
+    from .atomic import interrupted_line, quiet_stderr
+
+    quiet_stderr()  # (the SIGINT handler already has) library threads still unwinding print nothing more
+    interrupted_line(f"interrupted: {what}")
+    os._exit(130)  # not a normal exit: tearing down XLA's threads mid-compile can segfault (exit -11)
