@@ -28,7 +28,7 @@ from forward import matmul_roofline  # noqa: E402
 
 from vggt3_jax.streaming import compiled_bytes  # noqa: E402
 from vggt3_jax.train.loop import init_model  # noqa: E402
-from vggt3_jax.train.step import TrainConfig, make_step, optimizer, split  # noqa: E402
+from vggt3_jax.train.step import TrainConfig, make_step, optimizer, schedule, split  # noqa: E402
 
 
 def random_batch(b: int, s: int, h: int, w: int, seed: int = 0) -> dict:
@@ -47,16 +47,16 @@ def measure(config: str, b: int, s: int, hw, dtype: str, trainable: str, remat, 
     model = init_model("scratch", config).astype(dtype)
     cfg = TrainConfig(trainable=trainable, remat=remat, warmup=1)
     graphdef, train, frozen, rest = split(model.module, trainable)
-    tx = optimizer(cfg, b * s)
+    tx = optimizer(cfg)
     opt_state = tx.init(train)
     step = make_step(graphdef, tx, cfg)
-    batch = jax.device_put(random_batch(b, s, *hw))
-    compiled = step.lower(train, opt_state, frozen, rest, batch).compile()
+    batch, lr = jax.device_put(random_batch(b, s, *hw)), np.float32(schedule(cfg, b * s)(1))
+    compiled = step.lower(train, opt_state, frozen, rest, batch, lr).compile()
     flops = float((compiled.cost_analysis() or {}).get("flops", float("nan")))
     ts = []
     for i in range(repeat + 1):  # the first runs the compiled program once more: warm-up
         t = time.perf_counter()
-        train, opt_state, metrics = compiled(train, opt_state, frozen, rest, batch)
+        train, opt_state, metrics = compiled(train, opt_state, frozen, rest, batch, lr)
         jax.block_until_ready(metrics["total"])
         if i:
             ts.append(time.perf_counter() - t)

@@ -7,10 +7,9 @@ import tempfile
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 _flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8"
 if "xla_backend_optimization_level" not in _flags:
-    # The tiny test models spend far longer in LLVM than in running: its optimisation level 0 cuts the
-    # suite's compile-bound time by ~40% (measured). Semantics are unchanged (IEEE, no fast-math);
-    # benchmarks and users run XLA's default level.
-    _flags += " --xla_backend_optimization_level=0"
+    from util import TEST_XLA_FLAGS  # why: there
+
+    _flags += " " + TEST_XLA_FLAGS
 os.environ["XLA_FLAGS"] = _flags.strip()
 
 # Through the environment, so the command lines the tests start (train.py, infer.py, the multi-host

@@ -8,8 +8,7 @@ import json
 import os
 import sys
 
-os.environ["JAX_PLATFORMS"] = "cpu"
-os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
+os.environ["JAX_PLATFORMS"] = "cpu"  # XLA_FLAGS (4 fake devices, the tests' flags) come from test_multihost
 
 import jax  # noqa: E402
 

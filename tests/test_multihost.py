@@ -21,9 +21,11 @@ def _free_port() -> int:
 
 
 def _start(worker: str, args) -> list:
-    """Two processes of `worker` (PORT PROCESS_ID *args(i)) with their own device count and no test flags."""
+    """Two processes of `worker` (PORT PROCESS_ID *args(i)), 4 fake devices each, the tests' other XLA flags."""
     port = str(_free_port())
-    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES")}
+    env = {k: v for k, v in os.environ.items() if k != "JAX_NUM_CPU_DEVICES"}
+    env["XLA_FLAGS"] = env["XLA_FLAGS"].replace("device_count=8", "device_count=4")
+    assert "device_count=4" in env["XLA_FLAGS"], env["XLA_FLAGS"]
     return [subprocess.Popen([sys.executable, os.path.join(HERE, worker), port, str(i), *args(i)], env=env,
                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for i in range(2)]
 

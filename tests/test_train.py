@@ -1,5 +1,5 @@
 """Training: losses against hand values, loss goes down, frozen parameters stay, and a sharded step
-equals a single-device step (the end-to-end runs — resume after a kill, the CLI — are test_train_e2e.py)."""
+equals a single-device step (end-to-end: test_train_e2e.py, resume after a kill; test_train_cli.py, the CLI)."""
 
 import dataclasses
 import json
@@ -82,6 +82,34 @@ def test_collections_are_covisible(scenes):
             assert max(c[i, idx[k]] for i in idx[:k]) > 0.3 or best <= 0.3
     b1, b2 = data(5), data(5)
     np.testing.assert_array_equal(b1["images"], b2["images"])  # a pure function of the step
+
+
+def test_the_learning_rate_input_is_adamw_on_the_schedule():
+    """The step scales the optimiser's direction by -lr from the host's schedule: the same updates as
+    optax's AdamW (clipped) with that schedule inside, over warm-up and decay."""
+    import optax
+
+    from vggt3_jax.train.step import TrainConfig, optimizer, program_config, schedule
+
+    cfg = TrainConfig(steps=6, lr=3e-2, ref_batch=4, warmup=2, weight_decay=0.1, clip=0.5)
+    rng = np.random.default_rng(0)
+    params = {"a": jnp.asarray(rng.normal(size=(3, 4)), jnp.float32), "b": jnp.asarray(rng.normal(size=5), jnp.float32)}
+    ref_tx = optax.chain(optax.clip_by_global_norm(cfg.clip), optax.adamw(
+        schedule(cfg, 8), b1=cfg.b1, b2=cfg.b2, eps=cfg.eps, weight_decay=cfg.weight_decay))
+    tx, sched = optimizer(cfg), schedule(cfg, 8)
+    ref_p, ref_s, p, s = params, ref_tx.init(params), params, tx.init(params)
+    for step in range(cfg.steps):
+        g = jax.tree.map(lambda x: jnp.asarray(rng.normal(size=x.shape), jnp.float32), params)
+        u, ref_s = ref_tx.update(g, ref_s, ref_p)
+        ref_p = optax.apply_updates(ref_p, u)
+        u, s = tx.update(g, s, p)
+        p = optax.apply_updates(p, jax.tree.map(lambda x: -np.float32(sched(step)) * x, u))
+        for x, y in zip(jax.tree.leaves(p), jax.tree.leaves(ref_p)):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-7)
+    assert float(sched(0)) < float(sched(2)) > float(sched(5))  # warm-up, then decay: the test saw both
+    # the compiled step does not depend on the schedule, so runs with other --steps/--lr share it
+    assert program_config(cfg) == program_config(dataclasses.replace(cfg, steps=99, lr=1.0, warmup=7))
+    assert program_config(cfg) != program_config(dataclasses.replace(cfg, remat=None))
 
 
 def test_steps_lower_the_loss_and_leave_frozen_parameters(scenes, tmp_path):

@@ -8,6 +8,11 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 FIXTURES = os.path.join(HERE, "fixtures")
 SHARED = os.path.abspath(os.path.join(HERE, "..", "..", "shared"))
 CASES = ("s3_70x70", "s3_42x70", "s1_70x70")
+# XLA:CPU flags of every test process (conftest.py; the multi-host workers, which set their own device
+# count). The tiny test models spend far longer in LLVM than in running: LLVM's optimisation level 0
+# cuts the suite's compile-bound time by ~40% (measured). Semantics are unchanged (IEEE, no fast-math);
+# benchmarks and users run XLA's default level.
+TEST_XLA_FLAGS = "--xla_backend_optimization_level=0"
 
 
 def fixture_path(*parts):

@@ -73,11 +73,10 @@ class Trainer:
         if mesh is not None:  # parameters replicated over the mesh; batches sharded in `_put`
             self.train, self.frozen, self.rest = (parallel.replicate(t, mesh) for t in
                                                   (self.train, self.frozen, self.rest))
-        self.tx, self.step_fn = shared_step(self.graphdef, cfg, data.nominal_images, mesh is not None)
+        self.tx, self.step_fn, self._executables = shared_step(self.graphdef, cfg, mesh is not None)
         self.opt_state = self.tx.init(self.train)
         if mesh is not None:  # as the step returns it: otherwise the second step compiles the program again
             self.opt_state = parallel.replicate(self.opt_state, mesh)
-        self._executables = {}  # batch shape -> compiled step (several processes only: `_executable`)
         self.step = 0
         # Synchronous saves on CPU meshes (fake devices in tests), asynchronous on GPU/TPU. The CI hang
         # first blamed on async saves was the test process exhausting vm.max_map_count (tests/conftest.py).
@@ -186,7 +185,10 @@ class Trainer:
 
     def _one_step(self, step: int, batch: dict, t0: float) -> dict:
         arrays = self._put(batch)
-        args = (self.train, self.opt_state, self.frozen, self.rest, arrays)
+        lr = np.float32(self.tx_lr(step))
+        if self.mesh is not None:  # every input a global array (several processes need it)
+            lr = parallel.replicate(lr, self.mesh)
+        args = (self.train, self.opt_state, self.frozen, self.rest, arrays, lr)
         with runtime.mesh_scope(self.mesh):
             self.train, self.opt_state, m = self._executable(args)(*args)
         m = {k: float(v) for k, v in jax.device_get(m).items()}
@@ -204,7 +206,7 @@ class Trainer:
         (gloo) give the others to arrive at the step's first psum."""
         if jax.process_count() == 1:
             return self.step_fn
-        key = tuple((k, v.shape, str(v.dtype)) for k, v in sorted(args[-1].items()))
+        key = (self.mesh, *((k, v.shape, str(v.dtype)) for k, v in sorted(args[-2].items())))
         if key not in self._executables:
             self._executables[key] = self.step_fn.lower(*args).compile()
             parallel.barrier(f"train-step-compiled-{len(self._executables)}")

@@ -15,6 +15,7 @@ import dataclasses
 import functools
 import os
 import signal
+import sys
 import threading
 import time
 
@@ -93,9 +94,24 @@ def pipeline(batches: Batches, share: Share, start: int, stop: int | None = None
     ds = grain.MapDataset.source(StepSource(batches, share))[start:stop]
     it = ds.to_iter_dataset(grain.ReadOptions(num_threads=threads, prefetch_buffer_size=buffer if threads else 0))
     if workers:
+        _start_resource_tracker()
         it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=workers, per_worker_buffer_size=buffer),
                             worker_init_fn=functools.partial(_init_worker, os.getpid(), worker_init_fn))
     return it
+
+
+def _start_resource_tracker():
+    """The tracker the workers' shared memory registers with, started without its leak warning: workers
+    stopped mid-run (Ctrl-C, an error) hold batches they had not handed over; the tracker unlinks those
+    (nothing is left behind) but printed a warning for them on the user's terminal after the one line."""
+    from multiprocessing import resource_tracker
+
+    option = "ignore:resource_tracker:UserWarning"  # -W for the tracker's interpreter only
+    sys.warnoptions.append(option)
+    try:
+        resource_tracker.ensure_running()
+    finally:
+        sys.warnoptions.remove(option)
 
 
 def _init_worker(parent: int, then, index: int, count: int):

@@ -51,10 +51,20 @@ def schedule(cfg: TrainConfig, images_per_step: int):
     return optax.join_schedules([warm, decay], [cfg.warmup])
 
 
-def optimizer(cfg: TrainConfig, images_per_step: int):
+def optimizer(cfg: TrainConfig):
+    """AdamW with gradient clipping, before its learning rate: the step multiplies by -lr, an input of the
+    step (from `schedule` on the host), so the compiled program does not depend on the schedule — a run
+    with other --steps/--lr/--warmup (a resume that extends training, another test) reuses it."""
     return optax.chain(optax.clip_by_global_norm(cfg.clip),
-                       optax.adamw(schedule(cfg, images_per_step), b1=cfg.b1, b2=cfg.b2, eps=cfg.eps,
-                                   weight_decay=cfg.weight_decay))
+                       optax.scale_by_adam(b1=cfg.b1, b2=cfg.b2, eps=cfg.eps),
+                       optax.add_decayed_weights(cfg.weight_decay))
+
+
+def program_config(cfg: TrainConfig) -> TrainConfig:
+    """cfg without what only the host uses (the schedule): equal for runs that share the compiled step."""
+    base = TrainConfig()
+    return dataclasses.replace(cfg, **{f: getattr(base, f) for f in ("steps", "lr", "ref_batch", "warmup",
+                                                                     "warmup_from", "final_lr")})
 
 
 def split(module, kind: str):
@@ -66,17 +76,23 @@ def _norm(tree):
     return jnp.sqrt(sum(jnp.sum(jnp.square(x.astype(jnp.float32))) for x in jax.tree.leaves(tree)))
 
 
+def shared_step(graphdef, cfg: TrainConfig, sharded: bool):
+    return _shared_step(graphdef, program_config(cfg), sharded)
+
+
 @functools.lru_cache(maxsize=4)
-def shared_step(graphdef, cfg: TrainConfig, images_per_step: int, sharded: bool):
-    """(tx, step) for this network, schedule and layout, one per process: every Trainer built alike (a
-    resumed run, the tests' several trainers) reuses the traced and compiled step instead of tracing it
-    again and reloading it from the compilation cache (~25 s for the tiny test model on CPU)."""
-    tx = optimizer(cfg, images_per_step)
-    return tx, make_step(graphdef, tx, cfg, sharded)
+def _shared_step(graphdef, cfg: TrainConfig, sharded: bool):
+    """(tx, step, compiled) for this network, schedule and layout, one per process: every Trainer built
+    alike (a resumed run, the tests' several trainers) reuses the traced and compiled step instead of
+    tracing it again and reloading it from the compilation cache (~20 s for the tiny test model on CPU).
+    compiled: (mesh, batch shapes) -> the step compiled ahead, which several processes need."""
+    tx = optimizer(cfg)
+    return tx, make_step(graphdef, tx, cfg, sharded), {}
 
 
 def make_step(graphdef, tx, cfg: TrainConfig, sharded: bool = False):
-    """step(train, opt_state, frozen, rest, batch) -> (train, opt_state, metrics); frozen/rest unchanged.
+    """step(train, opt_state, frozen, rest, batch, lr) -> (train, opt_state, metrics); frozen/rest unchanged;
+    lr: this step's learning rate (a float32 scalar, `schedule(cfg, images)(step)`).
 
     The loss reads the runtime's own `forward` (the inference network, precision policy included).
     sharded (on a mesh): call it under `jax.set_mesh(mesh)` (`Trainer` does): the batch is sharded over
@@ -92,9 +108,10 @@ def make_step(graphdef, tx, cfg: TrainConfig, sharded: bool = False):
         return total_loss(preds, batch)
 
     @functools.partial(jax.jit, donate_argnums=(0, 1))
-    def step(train, opt_state, frozen, rest, batch):
+    def step(train, opt_state, frozen, rest, batch, lr):
         (loss, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(train, frozen, rest, batch)
         updates, opt_state = tx.update(grads, opt_state, train)
+        updates = jax.tree.map(lambda u: (-lr * u).astype(u.dtype), updates)
         train = optax.apply_updates(train, updates)
         metrics = {**terms, "grad_norm": _norm(grads), "update_norm": _norm(updates), "param_norm": _norm(train)}
         return train, opt_state, metrics
