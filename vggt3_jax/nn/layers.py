@@ -12,6 +12,8 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from ..ops.conv import conv_general_dilated
+
 
 class KeyStream:
     """Parameter-init keys fold_in(key(seed), 1), fold_in(key(seed), 2), ... (duck-types nnx.Rngs).
@@ -67,7 +69,8 @@ def conv(din: int, dout: int, k: int, prec: Precision, rngs: nnx.Rngs, *, stride
     # PyTorch's symmetric integer padding, spelled out (never 'SAME', which pads (0, 1) for even inputs).
     padding = pad if isinstance(pad, str) else ((pad, pad), (pad, pad))
     return nnx.Conv(din, dout, (k, k), strides=stride, padding=padding, use_bias=bias, feature_group_count=groups,
-                    dtype=prec.dtype, param_dtype=prec.param_dtype, rngs=rngs)
+                    dtype=prec.dtype, param_dtype=prec.param_dtype, rngs=rngs,
+                    conv_general_dilated=conv_general_dilated)  # a backward XLA:CPU runs fast (ops/conv.py)
 
 
 class ConvTranspose(nnx.Module):

@@ -11,6 +11,7 @@ from flax import nnx
 from .. import parallel
 from ..config import AggregatorConfig, MixerConfig
 from ..ops import ttt
+from ..ops.conv import conv_general_dilated
 from ..ops.rope import rope_2d
 from ..options import MixArgs
 from .layers import Precision, linear
@@ -27,7 +28,7 @@ class ShortConv(nnx.Module):
         bound = 1.0 / math.sqrt(k * k)  # PyTorch's default (kaiming-uniform, a=√5) for a depthwise conv
         self.conv = nnx.Conv(dim, dim, (k, k), padding=((k // 2, k // 2),) * 2, feature_group_count=dim,
                              use_bias=False, dtype=prec.dtype, param_dtype=prec.param_dtype,
-                             kernel_init=_uniform(bound), rngs=rngs)
+                             kernel_init=_uniform(bound), rngs=rngs, conv_general_dilated=conv_general_dilated)
 
     def __call__(self, v_bspc, grid):
         """Conv on the patch tokens of each view; camera/register tokens pass through unchanged."""
