@@ -185,7 +185,8 @@ class Trainer:
 
     def _one_step(self, step: int, batch: dict, t0: float) -> dict:
         arrays = self._put(batch)
-        lr = np.float32(self.tx_lr(step))
+        rate = float(self.tx_lr(step))
+        lr = np.float32(rate)
         if self.mesh is not None:  # every input a global array (several processes need it)
             lr = parallel.replicate(lr, self.mesh)
         args = (self.train, self.opt_state, self.frozen, self.rest, arrays, lr)
@@ -197,7 +198,7 @@ class Trainer:
             raise NonFiniteLoss(f"step {step}: non-finite {', '.join(bad)} (total {m['total']})")
         self.step = step + 1
         b, s = arrays["images"].shape[:2]  # the global batch
-        m.update(lr=float(self.tx_lr(step)), images=b * s, views=s, images_per_s=b * s / max(time.time() - t0, 1e-9))
+        m.update(lr=rate, images=b * s, views=s, images_per_s=b * s / max(time.time() - t0, 1e-9))
         return dict(m, step=self.step)
 
     def _executable(self, args):
