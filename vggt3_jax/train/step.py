@@ -82,7 +82,7 @@ def shared_step(graphdef, cfg: TrainConfig, sharded: bool):
 
 @functools.lru_cache(maxsize=4)
 def _shared_step(graphdef, cfg: TrainConfig, sharded: bool):
-    """(tx, step, compiled) for this network, schedule and layout, one per process: every Trainer built
+    """(tx, step, compiled) for this network, optimiser and layout, one per process: every Trainer built
     alike (a resumed run, the tests' several trainers) reuses the traced and compiled step instead of
     tracing it again and reloading it from the compilation cache (~20 s for the tiny test model on CPU).
     compiled: (mesh, batch shapes) -> the step compiled ahead, which several processes need."""
