@@ -57,3 +57,12 @@ def test_the_backward_reads_its_kernel_as_hwio():
 
     assert labels(conv_general_dilated) == {"01io"}
     assert "01oi" in labels(lax.conv_general_dilated)  # what XLA:CPU runs as a loop nest
+
+
+def test_depthwise_runs_as_multiply_adds_not_a_grouped_convolution():
+    """XLA:CPU ran the ShortConv's grouped convolution ~100× slower than its arithmetic warrants."""
+    x, w = jnp.ones((4, 6, 6, 8)), jnp.ones((3, 3, 1, 8))
+    dn = lax.conv_dimension_numbers(x.shape, w.shape, DN)
+    f = jax.jit(jax.grad(lambda x, w: jnp.sum(conv_general_dilated(x, w, (1, 1), ((1, 1), (1, 1)), dimension_numbers=dn,
+                                                                   feature_group_count=8) ** 2), argnums=(0, 1)))
+    assert "convolution(" not in f.lower(x, w).compile().as_text()

@@ -15,6 +15,7 @@ from __future__ import annotations
 import functools
 
 import jax
+import jax.numpy as jnp
 from jax import lax
 
 _NHWC = ("NHWC", "HWIO", "NHWC")
@@ -44,8 +45,25 @@ def _explicit_pads(padding, kernel) -> tuple | None:
 
 
 def _plain(x, w, pads, groups, precision):
+    if groups > 1:
+        return _depthwise(x, w, pads)
     return lax.conv_general_dilated(x, w, (1, 1), pads, dimension_numbers=_NHWC, feature_group_count=groups,
                                     precision=precision)
+
+
+def _depthwise(x_bhwc, w_ij1c, pads):
+    """Depthwise stride-1 convolution as kh·kw shifted multiply-adds (accumulated in at least float32).
+
+    XLA:CPU runs a grouped convolution slowly: the ShortConv's 3×3 over [128, 16, 16, 256] (the `small`
+    preset at N = 128) takes 0.35 s as one, 0.045 s as multiply-adds (2-core CPU, median of 10). In the
+    whole forward the gain is small: 56.1 s -> 55.1 s (same process, median of 2, the runs overlap).
+    """
+    kh, kw = w_ij1c.shape[:2]
+    acc = jnp.promote_types(x_bhwc.dtype, jnp.float32)
+    xp = jnp.pad(x_bhwc.astype(acc), ((0, 0), *pads, (0, 0)))
+    h, w = xp.shape[1] - kh + 1, xp.shape[2] - kw + 1
+    out = sum(xp[:, i:i + h, j:j + w] * w_ij1c[i, j, 0].astype(acc) for i in range(kh) for j in range(kw))
+    return out.astype(jnp.result_type(x_bhwc, w_ij1c))
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))

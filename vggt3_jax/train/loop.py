@@ -24,7 +24,7 @@ from ..checkpoints.load import load_model
 from ..model import Model, build_model
 from .data import Batches
 from .pipeline import Share, pipeline
-from .step import TrainConfig, shared_step, split
+from .step import TrainConfig, schedule, shared_step, split
 
 
 class NonFiniteLoss(RuntimeError):
@@ -59,6 +59,7 @@ class Trainer:
                  keep: int = 3, mesh=None, evaluate=None, eval_every: int = 0, tensorboard: bool = False,
                  workers: int = 0, threads: int = 2):
         self.model, self.data, self.cfg, self.workdir = model, data, cfg, os.path.abspath(workdir)
+        self._schedule = schedule(cfg, data.nominal_images)  # lr per step, evaluated on the host
         self.workers, self.threads = workers, threads  # the input pipeline's processes and threads
         self.share = Share.of(mesh)  # the block of every batch this process reads
         self._it, self._it_start = None, None  # the pipeline's iterator and the step it began at
@@ -185,7 +186,7 @@ class Trainer:
 
     def _one_step(self, step: int, batch: dict, t0: float) -> dict:
         arrays = self._put(batch)
-        rate = float(self.tx_lr(step))
+        rate = float(self._schedule(step))
         lr = np.float32(rate)
         if self.mesh is not None:  # every input a global array (several processes need it)
             lr = parallel.replicate(lr, self.mesh)
@@ -223,11 +224,6 @@ class Trainer:
             return jax.device_put(batch)
         spec = NamedSharding(self.mesh, P("data", "views"))  # each process hands over only its own block
         return {k: jax.make_array_from_process_local_data(spec, v, (b, s, *v.shape[2:])) for k, v in batch.items()}
-
-    def tx_lr(self, step: int) -> float:
-        from .step import schedule
-
-        return schedule(self.cfg, self.data.nominal_images)(step)
 
     def export(self, path: str):
         """The trained model as a saved model (`load_model(path)`)."""
