@@ -60,7 +60,7 @@ def test_the_backward_reads_its_kernel_as_hwio():
 
 
 def test_depthwise_runs_as_multiply_adds_not_a_grouped_convolution():
-    """XLA:CPU ran the ShortConv's grouped convolution ~100× slower than its arithmetic warrants."""
+    """The ShortConv: XLA:CPU's grouped convolution took 0.35 s where these multiply-adds take 0.045 s."""
     x, w = jnp.ones((4, 6, 6, 8)), jnp.ones((3, 3, 1, 8))
     dn = lax.conv_dimension_numbers(x.shape, w.shape, DN)
     f = jax.jit(jax.grad(lambda x, w: jnp.sum(conv_general_dilated(x, w, (1, 1), ((1, 1), (1, 1)), dimension_numbers=dn,

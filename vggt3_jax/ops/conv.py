@@ -7,7 +7,8 @@ step on CPU. Here the stride-1 case (every DPT and ShortConv convolution but one
 gradient directly, with the kernel flipped and transposed into `01io`; same values, other cases use lax's
 rule. Measured (tiny model, 8 views of 28×28, forward + backward, 2-core CPU): 0.147 s -> 0.080 s at
 XLA's default level, 1.18 s -> 0.26 s at the tests' LLVM level 0. The weight gradient (`f01b_i01o`,
-needed only when the heads train: `--trainable all`) is still lax's.
+needed only when the heads train: `--trainable all`) is still lax's. Depthwise convolutions (the
+ShortConv) run as multiply-adds instead of XLA:CPU's slow grouped convolution (`_depthwise`).
 """
 
 from __future__ import annotations
