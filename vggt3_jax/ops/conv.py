@@ -3,12 +3,13 @@
 `lax.conv_general_dilated`'s transpose rule convolves the output gradient with the flipped kernel read
 through swapped feature dimensions (dim labels `01oi`). XLA:CPU hands only `01io` kernels to its Eigen
 convolution and emits a plain loop nest for the rest, so the DPT heads' backward dominated a training
-step on CPU. Here the stride-1 case (every DPT and ShortConv convolution but one) states its input
+step on CPU. Here the stride-1 case (every DPT convolution but one) states its input
 gradient directly, with the kernel flipped and transposed into `01io`; same values, other cases use lax's
 rule. Measured (tiny model, 8 views of 28×28, forward + backward, 2-core CPU): 0.147 s -> 0.080 s at
 XLA's default level, 1.18 s -> 0.26 s at the tests' LLVM level 0. The weight gradient (`f01b_i01o`,
 needed only when the heads train: `--trainable all`) is still lax's. Depthwise convolutions (the
-ShortConv) run as multiply-adds instead of XLA:CPU's slow grouped convolution (`_depthwise`).
+ShortConv) run as multiply-adds instead of XLA:CPU's slow grouped convolution (`_depthwise`), with
+autodiff's gradients.
 """
 
 from __future__ import annotations
@@ -27,11 +28,12 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, r
     """`lax.conv_general_dilated`'s signature (what `nnx.Conv(conv_general_dilated=...)` calls)."""
     pads = _explicit_pads(padding, rhs.shape[:2])
     unit = lambda v: v is None or all(int(x) == 1 for x in v)  # noqa: E731
-    groups_ok = feature_group_count == 1 or rhs.shape[2:] == (1, feature_group_count)  # plain or depthwise
+    depthwise = feature_group_count > 1 and rhs.shape[2:] == (1, feature_group_count)
     nhwc = lhs.ndim == 4 and dimension_numbers == lax.conv_dimension_numbers(lhs.shape, rhs.shape, _NHWC)
-    if (nhwc and pads is not None and groups_ok and unit(window_strides) and unit(lhs_dilation)
-            and unit(rhs_dilation) and not any(v is not None for v in kwargs.values())):
-        return _conv(lhs, rhs, pads, feature_group_count, precision)
+    if (nhwc and pads is not None and (feature_group_count == 1 or depthwise) and unit(window_strides)
+            and unit(lhs_dilation) and unit(rhs_dilation) and not any(v is not None for v in kwargs.values())):
+        # depthwise: plain multiply-adds, whose autodiff gradients need no custom rule
+        return _depthwise(lhs, rhs, pads) if depthwise else _conv(lhs, rhs, pads, precision)
     return lax.conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation, rhs_dilation, dimension_numbers,
                                     feature_group_count, precision=precision, **kwargs)
 
@@ -45,11 +47,8 @@ def _explicit_pads(padding, kernel) -> tuple | None:
     return pads if ok else None
 
 
-def _plain(x, w, pads, groups, precision):
-    if groups > 1:
-        return _depthwise(x, w, pads)
-    return lax.conv_general_dilated(x, w, (1, 1), pads, dimension_numbers=_NHWC, feature_group_count=groups,
-                                    precision=precision)
+def _plain(x, w, pads, precision):
+    return lax.conv_general_dilated(x, w, (1, 1), pads, dimension_numbers=_NHWC, precision=precision)
 
 
 def _depthwise(x_bhwc, w_ij1c, pads):
@@ -67,24 +66,22 @@ def _depthwise(x_bhwc, w_ij1c, pads):
     return out.astype(jnp.result_type(x_bhwc, w_ij1c))
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
-def _conv(x, w, pads, groups, precision):
-    return _plain(x, w, pads, groups, precision)
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def _conv(x, w, pads, precision):
+    return _plain(x, w, pads, precision)
 
 
-def _conv_fwd(x, w, pads, groups, precision):
-    return _plain(x, w, pads, groups, precision), (x, w)
+def _conv_fwd(x, w, pads, precision):
+    return _plain(x, w, pads, precision), (x, w)
 
 
-def _conv_bwd(pads, groups, precision, res, g):
+def _conv_bwd(pads, precision, res, g):
     x, w = res
     kh, kw = w.shape[:2]
-    wt = w[::-1, ::-1]
-    if groups == 1:  # (kh, kw, out, in): the transposed convolution's kernel, laid out as HWIO
-        wt = wt.swapaxes(2, 3)
+    wt = w[::-1, ::-1].swapaxes(2, 3)  # (kh, kw, out, in): the transposed convolution's kernel, as HWIO
     pads_t = ((kh - 1 - pads[0][0], kh - 1 - pads[0][1]), (kw - 1 - pads[1][0], kw - 1 - pads[1][1]))
-    dx = _plain(g, wt.astype(g.dtype), pads_t, groups, precision)
-    _, vjp_w = jax.vjp(lambda w_: _plain(x, w_, pads, groups, precision), w)  # unused (frozen w): dead code
+    dx = _plain(g, wt.astype(g.dtype), pads_t, precision)
+    _, vjp_w = jax.vjp(lambda w_: _plain(x, w_, pads, precision), w)  # unused (frozen w): dead code
     return dx.astype(x.dtype), vjp_w(g)[0]
 
 
