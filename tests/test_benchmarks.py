@@ -37,3 +37,12 @@ def test_train_step_benchmark_smoke_measures_the_step():
     (row,) = train_step.main(["--smoke"])
     assert row["config"] == "tiny_ttt" and 0 < row["trainable"] < row["params"]  # only global attention trains
     assert row["flops"] > 0 and row["peak_bytes"] > 0 and row["seconds"] > 0 and math.isfinite(row["loss"])
+
+
+def test_ttt_layer_benchmark_times_every_row_and_checks_the_gradients(capsys):
+    import ttt_layer
+
+    med = ttt_layer.main(["--views", "2", "--tokens", "20", "--repeat", "1"])
+    assert len(med) == 4 and all(t > 0 for t in med.values())
+    diffs = [float(line.rsplit(" ", 1)[1]) for line in capsys.readouterr().out.splitlines() if "rel. diff" in line]
+    assert len(diffs) == 3 and max(diffs) < 1e-5  # the three gradients agree (fp32)

@@ -90,9 +90,8 @@ def _layer0(model, ref):
             silu = jax.nn.silu(t)
             out[f"{name}_after_silu"] = silu
             out[f"{name}_after_rope"] = rope_2d(silu, pos, attn.rope_freq)
-        bh = lambda t: jnp.moveaxis(t[0], 1, 0)  # noqa: E731  [1, n, h, d] -> the fixture's (B·H, n, d)
-        out.update(q_after_l2=bh(q), k_after_l2=bh(k), v_after_silu=bh(v))
-        out.update({f"lr{j}": bh(r[..., None]) for j, r in enumerate(rates)})
+        out.update(q_after_l2=q[0], k_after_l2=k[0], v_after_silu=v[0])  # [1, h, n, d]: the fixture's (B·H, n, d)
+        out.update({f"lr{j}": r[0][..., None] for j, r in enumerate(rates)})
         w = attn.initial_weights(1, q.dtype)
         out.update({f"w{j}_init": t[0] for j, t in enumerate(w)})
         norms = ttt.FastWeights(*(ttt.col_norms(t) for t in w))
@@ -107,7 +106,7 @@ def _layer0(model, ref):
             out[f"attn_out_steps{steps}"] = attn(z, pos, mix)[0]
             out[f"block_out_steps{steps}"] = blk(x, pos, mix)[0]
             fitted = attn.fit(lambda w: ttt.inner_grad(w, k, v, rates), 1, q.dtype, steps)
-            out[f"out_before_proj_steps{steps}"] = ttt.fast_apply(fitted, q).reshape(1, 90, 64)
+            out[f"out_before_proj_steps{steps}"] = jnp.swapaxes(ttt.fast_apply(fitted, q), 1, 2).reshape(1, 90, 64)
     for name in ("q_raw", "k_raw", "v_raw", "v_after_conv", "q_after_conv", "k_after_conv", "q_after_silu",
                  "k_after_silu", "q_after_rope", "k_after_rope"):
         out[name] = jnp.moveaxis(out[name], 2, 1)  # the fixture holds pre-RoPE stages as (B, H, N, d)

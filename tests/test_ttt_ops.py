@@ -13,12 +13,12 @@ B, N, H, D, F = 2, 37, 3, 8, 24  # odd sizes to catch axis mix-ups
 
 def _problem(seed=0, dtype=np.float64):
     rng = np.random.default_rng(seed)
-    k = rng.normal(size=(B, N, H, D))
+    k = rng.normal(size=(B, H, N, D))  # head-major tokens, as ops/ttt takes them
     k /= np.linalg.norm(k, axis=-1, keepdims=True)
-    v = rng.normal(size=(B, N, H, D))
+    v = rng.normal(size=(B, H, N, D))
     w = ttt.FastWeights(rng.normal(size=(B, H, D, F)) * np.sqrt(2 / D), rng.normal(size=(B, H, F, D)) * np.sqrt(2 / F),
                         rng.normal(size=(B, H, D, F)) * np.sqrt(2 / D))
-    rates = ttt.Rates(*(rng.uniform(0.001, 0.2, size=(B, N, H)) for _ in range(3)))
+    rates = ttt.Rates(*(rng.uniform(0.001, 0.2, size=(B, H, N)) for _ in range(3)))
     cast = lambda t: jax.tree.map(lambda a: jnp.asarray(a, dtype), t)  # noqa: E731
     return cast(w), cast(k), cast(v), cast(rates)
 
@@ -34,12 +34,12 @@ def test_jax_grad_equals_official_closed_form(x64):
 def test_gradient_is_a_sum_over_tokens_and_masked_tokens_add_nothing(x64):
     w, k, v, rates = _problem()
     full = ttt.inner_grad(w, k, v, rates)
-    a = ttt.inner_grad(w, k[:, :20], v[:, :20], ttt.Rates(*(r[:, :20] for r in rates)))
-    b = ttt.inner_grad(w, k[:, 20:], v[:, 20:], ttt.Rates(*(r[:, 20:] for r in rates)))
+    a = ttt.inner_grad(w, k[:, :, :20], v[:, :, :20], ttt.Rates(*(r[:, :, :20] for r in rates)))
+    b = ttt.inner_grad(w, k[:, :, 20:], v[:, :, 20:], ttt.Rates(*(r[:, :, 20:] for r in rates)))
     for f, x, y in zip(full, a, b):  # chunked accumulation (streaming, sharding) == one pass
         np.testing.assert_allclose(np.asarray(x + y), np.asarray(f), rtol=1e-12, atol=1e-13)
     mask = (np.arange(N) < 20).astype(np.float64)
-    masked = ttt.inner_grad(w, k, v, ttt.Rates(*(r * mask[:, None] for r in rates)))
+    masked = ttt.inner_grad(w, k, v, ttt.Rates(*(r * mask for r in rates)))
     for m, x in zip(masked, a):
         np.testing.assert_allclose(np.asarray(m), np.asarray(x), rtol=1e-13, atol=1e-15)
 

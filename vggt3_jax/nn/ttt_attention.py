@@ -68,7 +68,8 @@ class FastWeightAttention(nnx.Module):
             self.short_conv_qkv = nnx.Dict({"2": ShortConv(c, mixer.short_conv_size, prec, rngs)})  # V only
 
     def project(self, x_bnd, pos_bn2, grid, token_mask=None):
-        """-> q, k (SiLU, RoPE, L2), v (ShortConv, SiLU) [b, n, h, d] and per-token rates [b, n, h] (fp32).
+        """-> q, k (SiLU, RoPE, L2), v (ShortConv, SiLU) [b, h, n, d] and per-token rates [b, h, n] (fp32),
+        head-major as ops/ttt wants them.
 
         token_mask [b, n] (1 real, 0 padding) zeroes padded tokens' rates: they add exactly nothing to G.
         """
@@ -86,9 +87,10 @@ class FastWeightAttention(nnx.Module):
         k = k / (jnp.linalg.norm(k, axis=-1, keepdims=True) + eps)
         lr = jax.nn.softplus(self.lr_fc(x_bnd).astype(dt) + inv_softplus(self.cfg.base_lr))
         lr = lr.reshape(b, n, 3, h)  # columns j·H + h: (lrs h), lrs outer
-        rates = ttt.Rates(lr[:, :, 0], lr[:, :, 1], lr[:, :, 2])
         if token_mask is not None:
-            rates = ttt.Rates(*(r * token_mask[..., None].astype(r.dtype) for r in rates))
+            lr = lr * token_mask[:, :, None, None].astype(lr.dtype)
+        rates = ttt.Rates(*(jnp.swapaxes(lr[:, :, j], 1, 2) for j in range(3)))
+        q, k, v = (jnp.swapaxes(t, 1, 2) for t in (q, k, v))
         return q, k, v, rates
 
     def initial_weights(self, b: int, dtype) -> ttt.FastWeights:
@@ -104,9 +106,9 @@ class FastWeightAttention(nnx.Module):
         """The fitted fast weights from the initial ones; grad_fn(W) is G over all tokens (see ttt.fit)."""
         return ttt.fit(self.initial_weights(b, dtype), grad_fn, steps, update, **self.update_kw())
 
-    def output(self, w: ttt.FastWeights, q_bnhd):
-        b, n, h, d = q_bnhd.shape
-        return self.proj(ttt.fast_apply(w, q_bnhd).reshape(b, n, h * d))
+    def output(self, w: ttt.FastWeights, q_bhnd):
+        b, h, n, d = q_bhnd.shape
+        return self.proj(jnp.swapaxes(ttt.fast_apply(w, q_bhnd), 1, 2).reshape(b, n, h * d))
 
     def __call__(self, x_bnd, pos_bn2, mix: MixArgs):
         """-> (out, fast weights): fit on all tokens (unless mix.fast_weights are given, frozen), apply to q.

@@ -10,7 +10,11 @@ the per-matrix rate only scales the *weight* gradient of the matmul that uses W_
 custom VJP of that matmul (`lr_matmul`); cotangents flowing to other matrices stay unweighted. The
 custom VJP is itself differentiable, so training differentiates through the inner update.
 
-Layouts: tokens [b, n, h, d]; per-token rates [b, n, h]; fast weights [b, h, d, f] / [b, h, f, d].
+Layouts: tokens [b, h, n, d]; per-token rates [b, h, n]; fast weights [b, h, d, f] / [b, h, f, d].
+Head-major tokens (the official layout too) put the token axis n second-minor in every operand, so the
+weight gradients' contractions over n run as matmuls on the buffers as they are; with token-major
+[b, n, h, d] XLA:CPU copied each [h, f, n] hidden tensor to a transposed layout first (the inner
+gradient at h=8, n=33,408, d=32, f=128: 2.5 s -> 1.3 s, `benchmarks/ttt_layer.py`).
 """
 
 from __future__ import annotations
@@ -29,63 +33,63 @@ class FastWeights(NamedTuple):
 
 
 class Rates(NamedTuple):
-    lr0: jax.Array  # [b, n, h]
+    lr0: jax.Array  # [b, h, n]
     lr1: jax.Array
     lr2: jax.Array
 
 
 @jax.custom_vjp
-def lr_matmul(x_bnhd, w_bhdf, lr_bnh):
+def lr_matmul(x_bhnd, w_bhdf, lr_bhn):
     """x @ W per head, whose weight gradient is weighted per token: dW = Σ_i lr_i x_iᵀ dy_i."""
-    return jnp.einsum("bnhd,bhdf->bnhf", x_bnhd, w_bhdf)
+    return jnp.einsum("bhnd,bhdf->bhnf", x_bhnd, w_bhdf)
 
 
 def _lr_matmul_fwd(x, w, lr):
     return lr_matmul(x, w, lr), (x, w, lr)
 
 
-def _lr_matmul_bwd(res, dy_bnhf):
+def _lr_matmul_bwd(res, dy_bhnf):
     x, w, lr = res
-    dx = jnp.einsum("bnhf,bhdf->bnhd", dy_bnhf, w)
-    dw = jnp.einsum("bnhd,bnhf->bhdf", x * lr[..., None], dy_bnhf)
+    dx = jnp.einsum("bhnf,bhdf->bhnd", dy_bhnf, w)
+    dw = jnp.einsum("bhnd,bhnf->bhdf", x * lr[..., None], dy_bhnf)
     return dx, dw, jnp.zeros_like(lr)  # the rates only weight the fit; they get no gradient of their own here
 
 
 lr_matmul.defvjp(_lr_matmul_fwd, _lr_matmul_bwd)
 
 
-def fast_apply(w: FastWeights, x_bnhd):
-    """T(x) = (silu(x W0) ⊙ (x W2)) W1 per head: [b, n, h, d] -> [b, n, h, d]."""
-    g = jnp.einsum("bnhd,bhdf->bnhf", x_bnhd, w.w0)
-    u = jnp.einsum("bnhd,bhdf->bnhf", x_bnhd, w.w2)
-    return jnp.einsum("bnhf,bhfd->bnhd", jax.nn.silu(g) * u, w.w1)
+def fast_apply(w: FastWeights, x_bhnd):
+    """T(x) = (silu(x W0) ⊙ (x W2)) W1 per head: [b, h, n, d] -> [b, h, n, d]."""
+    g = jnp.einsum("bhnd,bhdf->bhnf", x_bhnd, w.w0)
+    u = jnp.einsum("bhnd,bhdf->bhnf", x_bhnd, w.w2)
+    return jnp.einsum("bhnf,bhfd->bhnd", jax.nn.silu(g) * u, w.w1)
 
 
-def inner_loss(w: FastWeights, k_bnhd, v_bnhd, rates: Rates):
+def inner_loss(w: FastWeights, k_bhnd, v_bhnd, rates: Rates):
     """L = −Σ_i ⟨T(k_i), v_i⟩ with each matrix's weight gradient weighted by its per-token rate."""
-    g = lr_matmul(k_bnhd, w.w0, rates.lr0)
-    u = lr_matmul(k_bnhd, w.w2, rates.lr2)
+    g = lr_matmul(k_bhnd, w.w0, rates.lr0)
+    u = lr_matmul(k_bhnd, w.w2, rates.lr2)
     hidden = jax.nn.silu(g) * u
     pred = lr_matmul(hidden, w.w1, rates.lr1)
-    return -jnp.sum(pred * v_bnhd)
+    return -jnp.sum(pred * v_bhnd)
 
 
-def inner_grad(w: FastWeights, k_bnhd, v_bnhd, rates: Rates) -> FastWeights:
+def inner_grad(w: FastWeights, k_bhnd, v_bhnd, rates: Rates) -> FastWeights:
     """G = −∇L: the ascent direction of the rate-weighted dot product, summed over tokens."""
-    return jax.tree.map(jnp.negative, jax.grad(inner_loss)(w, k_bnhd, v_bnhd, rates))
+    return jax.tree.map(jnp.negative, jax.grad(inner_loss)(w, k_bhnd, v_bhnd, rates))
 
 
 def closed_form_grad(w: FastWeights, k, v, rates: Rates) -> FastWeights:
     """The official manual gradients (LaCT / VGG-T³), for tests."""
-    g = jnp.einsum("bnhd,bhdf->bnhf", k, w.w0)
-    u = jnp.einsum("bnhd,bhdf->bnhf", k, w.w2)
+    g = jnp.einsum("bhnd,bhdf->bhnf", k, w.w0)
+    u = jnp.einsum("bhnd,bhdf->bhnf", k, w.w2)
     sg = jax.nn.sigmoid(g)
     s = g * sg
-    delta = jnp.einsum("bnhd,bhfd->bnhf", v, w.w1)
+    delta = jnp.einsum("bhnd,bhfd->bhnf", v, w.w1)
     dgate = delta * u * sg * (1 + g * (1 - sg))
-    g1 = jnp.einsum("bnhf,bnhd->bhfd", rates.lr1[..., None] * s * u, v)
-    g0 = jnp.einsum("bnhd,bnhf->bhdf", rates.lr0[..., None] * k, dgate)
-    g2 = jnp.einsum("bnhd,bnhf->bhdf", rates.lr2[..., None] * k, delta * s)
+    g1 = jnp.einsum("bhnf,bhnd->bhfd", rates.lr1[..., None] * s * u, v)
+    g0 = jnp.einsum("bhnd,bhnf->bhdf", rates.lr0[..., None] * k, dgate)
+    g2 = jnp.einsum("bhnd,bhnf->bhdf", rates.lr2[..., None] * k, delta * s)
     return FastWeights(g0, g1, g2)
 
 
