@@ -67,6 +67,33 @@ def test_opening_a_scene_reads_no_image(scene, tmp_path):
         open_scene(str(tmp_path / "s"))
 
 
+def test_views_read_from_many_threads_parse_depth_headers_one_at_a_time(scene, tmp_path, monkeypatch):
+    """numpy parses .npy headers with ast.literal_eval, which CPython 3.11 breaks when threads overlap
+    (SystemError "AST constructor recursion depth mismatch"); the training pipeline reads views from threads."""
+    import ast
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    write_scene(str(tmp_path / "s"), scene)
+    idx = open_scene(str(tmp_path / "s"))
+    inside, most, lock, parse = [0], [0], threading.Lock(), ast.literal_eval
+
+    def slow_parse(text):  # holds the parse open long enough for any other thread to overlap it
+        with lock:
+            inside[0] += 1
+            most[0] = max(most[0], inside[0])
+        time.sleep(0.01)
+        with lock:
+            inside[0] -= 1
+        return parse(text)
+
+    monkeypatch.setattr(ast, "literal_eval", slow_parse)
+    with ThreadPoolExecutor(6) as pool:
+        views = list(pool.map(idx.view, [i % len(idx) for i in range(24)]))
+    np.testing.assert_array_equal(views[7][1], scene.depth[1])
+    assert most[0] == 1
+
+
 def test_loader_reports_bad_files(scene, tmp_path):
     with pytest.raises(InputError, match="no scene.json"):
         load_scene(str(tmp_path))

@@ -26,6 +26,7 @@ import numpy as np
 
 from ..atomic import staged_dir, write_json
 from .images import InputError, read_image
+from .npy import load_npy
 
 FORMAT, VERSION = "vggt3-scene", 1
 
@@ -67,7 +68,7 @@ def _read_depth(path: str, entry: dict, hw, where: str) -> np.ndarray:
     if not os.path.isfile(path):
         raise InputError(f"{path}: depth file missing ({where})")
     if path.endswith(".npy"):
-        d = np.load(path).astype(np.float32)
+        d = load_npy(path).astype(np.float32)
     else:
         raw = cv2.imread(path, cv2.IMREAD_UNCHANGED)
         if raw is None or raw.dtype != np.uint16 or raw.ndim != 2:

@@ -16,6 +16,7 @@ import os
 import numpy as np
 
 from ..atomic import atomic_file
+from ..data.npy import load_npy
 from ..data.scenes import SceneData, open_scene
 from ..eval.protocols import unproject
 from .augment import check_shape_args, crop_box, crop_resize, sample_shape
@@ -90,7 +91,7 @@ def load_covis(folder: str, scene) -> np.ndarray:
     """The scene's cached covis.npy, else computed (reading every view once: a SceneIndex is loaded)."""
     path = os.path.join(folder, "covis.npy")
     if os.path.isfile(path):
-        c = np.load(path)
+        c = load_npy(path)
         if c.shape == (len(scene.names),) * 2:
             return c
     c = covisibility(scene if isinstance(scene, SceneData) else scene.load())
