@@ -13,8 +13,8 @@ custom VJP is itself differentiable, so training differentiates through the inne
 Layouts: tokens [b, h, n, d]; per-token rates [b, h, n]; fast weights [b, h, d, f] / [b, h, f, d].
 Head-major tokens (the official layout too) put the token axis n second-minor in every operand, so the
 weight gradients' contractions over n run as matmuls on the buffers as they are; with token-major
-[b, n, h, d] XLA:CPU copied each [h, f, n] hidden tensor to a transposed layout first (the inner
-gradient at h=8, n=33,408, d=32, f=128: 2.5 s -> 1.3 s, `benchmarks/ttt_layer.py`).
+[b, n, h, d] XLA:CPU copied each [h, f, n] hidden tensor to a transposed layout first (the closed-form
+gradient at h=8, n=33,408, d=32, f=128: 1.17 s token-major, 0.78 s head-major; `benchmarks/ttt_layer.py`).
 """
 
 from __future__ import annotations
