@@ -3,7 +3,7 @@
 Subcommands: reconstruct (default), localize, convert, view; `python infer.py -h` lists the options.
 """
 
-from vggt3_jax.entry import infer
+from vggt3_jax.cli.entry import infer
 
 if __name__ == "__main__":
     infer()

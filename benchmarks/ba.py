@@ -63,7 +63,7 @@ def scores(ext, gt_ext) -> dict:
 
 def run_set(model, name: str) -> list[dict]:
     from vggt3_jax import reconstruct
-    from vggt3_jax.refine import refine
+    from vggt3_jax.reconstruction.ba.refine import refine
 
     paths, gt_K, gt_ext, unit = SETS[name]()
     rec = reconstruct(model, paths)

@@ -24,7 +24,7 @@ import numpy as np
 
 import vggt3_jax
 from vggt3_jax import runtime
-from vggt3_jax.streaming import compiled_bytes
+from vggt3_jax.runtime.streaming import compiled_bytes
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 

@@ -24,7 +24,7 @@ import numpy as np
 import vggt3_jax
 from vggt3_jax import runtime
 from vggt3_jax.config import MixerConfig
-from vggt3_jax.streaming import compiled_bytes
+from vggt3_jax.runtime.streaming import compiled_bytes
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -48,7 +48,7 @@ def _models(base):
 
 
 def _ttt_cfg(base):
-    from vggt3_jax.linearization import ttt_config
+    from vggt3_jax.checkpoints.linearization import ttt_config
 
     return ttt_config(base)
 

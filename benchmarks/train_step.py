@@ -26,7 +26,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from forward import matmul_roofline  # noqa: E402
 
-from vggt3_jax.streaming import compiled_bytes  # noqa: E402
+from vggt3_jax.runtime.streaming import compiled_bytes  # noqa: E402
 from vggt3_jax.train.loop import init_model  # noqa: E402
 from vggt3_jax.train.step import TrainConfig, make_step, optimizer, schedule, split  # noqa: E402
 

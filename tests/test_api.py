@@ -6,7 +6,7 @@ import pytest
 from util import load_case, rel_err
 
 import vggt3_jax
-from vggt3_jax.options import RunOptions
+from vggt3_jax.config.options import RunOptions
 
 BF16_BOUND = 5e-2  # measured ≤ 1.1e-2 relative to max|fp32| on the tiny fixture; bf16 operands carry 3 digits
 

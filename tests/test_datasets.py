@@ -15,7 +15,7 @@ from vggt3_jax.data import converters
 from vggt3_jax.data.co3d import from_co3d
 from vggt3_jax.data.images import InputError
 from vggt3_jax.data.synthetic import make_scene
-from vggt3_jax.export import write_colmap
+from vggt3_jax.io.export import write_colmap
 
 
 @pytest.fixture(scope="module")
@@ -142,8 +142,8 @@ def test_co3d_cameras_project_as_pytorch3d_does(scene, tmp_path, fmt):
 
 
 def test_convert_command_line(scene, tmp_path, capsys):
+    from vggt3_jax.cli.infer import evaluate as cli
     from vggt3_jax.data.scenes import load_scene
-    from vggt3_jax.eval import cli
 
     cat, seq, _ = _co3d_sample(tmp_path, scene, "ndc_isotropic")
     assert cli.main(["convert", "co3d", cat, str(tmp_path / "out"), "--sequence", seq]) == 0

@@ -13,7 +13,7 @@ from util import SHARED, assemble_weights, fixture_path
 
 import vggt3_jax
 from vggt3_jax.checkpoints.load import matches
-from vggt3_jax.official_config import from_hub_config
+from vggt3_jax.config.official import from_hub_config
 
 
 def _hub(name):

@@ -143,7 +143,7 @@ def test_video_frames_are_sampled(tmp_path):
 
 def test_original_images_are_exported_for_trainers(tmp_path):
     """images/ beside sparse/0: video frames decoded again at their full size, files linked or copied."""
-    from vggt3_jax.export import write_original_images
+    from vggt3_jax.io.export import write_original_images
 
     path = _video(tmp_path / "v.avi", fps=10.0, frames=30)
     cv2.imwrite(str(tmp_path / "photo.png"), np.full((20, 30, 3), 77, np.uint8))

@@ -83,7 +83,7 @@ def test_auto_chunk_fits_the_memory_budget(model):
     """stream_chunk="auto": in memory when all fits, else a minibatch whose compiled footprint is under the
     budget (and so is every step the streamed run measured), same outputs; below one view, MemoryError."""
     from vggt3_jax import runtime
-    from vggt3_jax.budget import footprint
+    from vggt3_jax.runtime.budget import footprint
 
     images = _images(13, b=2)
     fp = {v: footprint(model, "predict", images, v, ttt_steps=2) for v in (1, 3, 13)}
@@ -143,7 +143,7 @@ def test_streaming_host_offload_kinds_agree(model, mesh_shape):
     """Tokens waiting in pinned host memory (the default where the backend has it, as XLA:CPU does)
     or as numpy copies: the same outputs; a sink (disk spill) gets numpy."""
     from vggt3_jax import runtime
-    from vggt3_jax.streaming import offload_kind
+    from vggt3_jax.runtime.streaming import offload_kind
 
     mesh = None if mesh_shape is None else make_mesh(views=mesh_shape[1], data=mesh_shape[0])
     outs = {}

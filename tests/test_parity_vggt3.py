@@ -14,10 +14,10 @@ from util import CASES, assemble_weights, compare_all, load_case
 
 import vggt3_jax
 from vggt3_jax import runtime
-from vggt3_jax.localization import Scene
+from vggt3_jax.config.options import MixArgs, RunOptions
 from vggt3_jax.ops import ttt
 from vggt3_jax.ops.rope import rope_2d
-from vggt3_jax.options import MixArgs, RunOptions
+from vggt3_jax.runtime.localization import Scene
 
 F64_TOL = {"s3_70x70": 1e-12, "s1_70x70": 1e-12, "s3_42x70": 5e-7}
 

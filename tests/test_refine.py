@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from vggt3_jax import matching, refine
 from vggt3_jax.data.images import Frame, InputError
 from vggt3_jax.data.preprocess import intrinsics_to_original
 from vggt3_jax.data.synthetic import make_scene
 from vggt3_jax.eval.metrics import relative_pose_errors
-from vggt3_jax.intrinsics import from_focal, read_intrinsics
 from vggt3_jax.reconstruction import Reconstruction
+from vggt3_jax.reconstruction.ba import matching, refine
+from vggt3_jax.reconstruction.intrinsics import from_focal, read_intrinsics
 
 FRAME = Frame("a.png", "<array>", (480, 640), (3.0, -5.0), (640 / 70, 480 / 56))
 
@@ -115,7 +115,7 @@ def test_bundle_adjustment_from_tracks(scene):
 def test_track_correspondences_drop_what_the_geometry_refutes(scene):
     """A head that sees everything everywhere (random tracks, vis = 1) yields no track at all: the
     predicted geometry and the epipolar check refute every observation but the query's own."""
-    from vggt3_jax import tracks
+    from vggt3_jax.reconstruction.ba import tracks
 
     rec = _rec(scene, scene.extrinsic)
     rng = np.random.default_rng(0)

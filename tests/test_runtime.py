@@ -13,7 +13,7 @@ from util import assemble_weights
 
 import vggt3_jax
 from vggt3_jax import parallel, runtime
-from vggt3_jax.options import INFER_TTT_STEPS, TRAIN_TTT_STEPS, RunOptions
+from vggt3_jax.config.options import INFER_TTT_STEPS, TRAIN_TTT_STEPS, RunOptions
 from vggt3_jax.train.step import TrainConfig
 
 N, H, W = 8, 28, 42
@@ -128,7 +128,7 @@ def test_non_finite_weights_are_refused_naming_the_tensor(tmp_path):
 
 def test_non_finite_predictions_fail_infer_with_one_line_and_no_outputs(tmp_path, capsys):
     """Finite weights that overflow (a 1e30 bias before exp) make infinite depth: one line, exit 2."""
-    from vggt3_jax.cli import main
+    from vggt3_jax.cli.infer import main
 
     sd = load_file(assemble_weights("vggt_tiny", str(tmp_path / "w.safetensors")))
     sd["depth_head.scratch.output_conv2.2.bias"][:] = 1e30
@@ -148,7 +148,7 @@ def test_non_finite_predictions_fail_infer_with_one_line_and_no_outputs(tmp_path
 
 
 def test_json_refuses_nan(tmp_path):
-    from vggt3_jax.atomic import write_json
+    from vggt3_jax.io.atomic import write_json
 
     with pytest.raises(ValueError):
         write_json(str(tmp_path / "x.json"), {"fx": float("nan")})

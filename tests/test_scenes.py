@@ -111,7 +111,7 @@ def test_loader_reports_bad_files(scene, tmp_path):
 
 
 def test_colmap_round_trip(scene, tmp_path):
-    from vggt3_jax.export import write_colmap
+    from vggt3_jax.io.export import write_colmap
 
     img_dir = tmp_path / "images"
     img_dir.mkdir()

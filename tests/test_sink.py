@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 import vggt3_jax
-from vggt3_jax import cli
+from vggt3_jax.cli.infer import infer as cli
 from vggt3_jax.data.preprocess import load_images, load_images_to
+from vggt3_jax.io.store import DiskArray, PaddedViews, Spill
 from vggt3_jax.reconstruction import Reconstruction
-from vggt3_jax.store import DiskArray, PaddedViews, Spill
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 EXAMPLE = os.path.join(ROOT, "vggt3_jax", "demo", "example")

@@ -107,7 +107,7 @@ def test_models_without_a_track_head_say_so(vggt_tiny_model):
 
 
 def test_linearized_models_have_no_track_head():
-    from vggt3_jax.linearization import ttt_config
+    from vggt3_jax.checkpoints.linearization import ttt_config
 
     assert ttt_config(vggt3_jax.preset("vggt_1b")).track_head is None
     assert vggt3_jax.preset("vggt3_1b").track_head is None and vggt3_jax.preset("vggt_1b").track_head is not None
@@ -116,7 +116,7 @@ def test_linearized_models_have_no_track_head():
 def test_model_tracker_puts_each_query_view_first(track_weights):
     """Bundle adjustment's tracker: view q's points tracked by the model run with view q first, returned
     in input order; the query view's own track is its query points."""
-    from vggt3_jax import tracks
+    from vggt3_jax.reconstruction.ba import tracks
 
     model = vggt3_jax.load_model(track_weights, progress=False)
     images = _case("s3_70x70")["images"][0].astype(np.float32)

@@ -145,7 +145,7 @@ def test_sharded_step_equals_single_device(scenes, tmp_path):
 
 
 def test_mesh_flag():
-    from vggt3_jax.train.cli import build_mesh
+    from vggt3_jax.cli.train import build_mesh
 
     assert dict(build_mesh("2x4").shape) == {"data": 2, "views": 4}
     assert build_mesh("none") is None and dict(build_mesh(None).shape) == {"data": 8, "views": 1}

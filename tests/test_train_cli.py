@@ -17,7 +17,7 @@ def scenes(tmp_path_factory):
 @pytest.mark.slow
 def test_cli_trains_bf16_with_view_range_adaptive_batch_and_aspect(scenes, tmp_path):
     from vggt3_jax import load_model
-    from vggt3_jax.train.cli import main
+    from vggt3_jax.cli.train import main
 
     wd, out = tmp_path / "run", tmp_path / "model"
     rc = main(["--config", "tiny", "--data", os.path.dirname(scenes[0]), "--workdir", str(wd), "--steps", "2",
@@ -35,7 +35,7 @@ def test_cli_trains_bf16_with_view_range_adaptive_batch_and_aspect(scenes, tmp_p
 def test_cli_evaluates_held_out_scenes_and_writes_tensorboard(scenes, tmp_path):
     """--eval scores the held-out scene with eval.py's protocols every --eval-every steps and at the end,
     into metrics.jsonl beside the training lines and into TensorBoard event files."""
-    from vggt3_jax.train.cli import main
+    from vggt3_jax.cli.train import main
 
     wd = tmp_path / "run"
     rc = main(["--config", "tiny", "--data", scenes[0], "--eval", scenes[1], "--eval-every", "2", "--eval-views", "4",
@@ -60,9 +60,9 @@ def test_the_shared_dtu_scan_and_rgbd_sequence_train_through_the_pipeline(tmp_pa
     import cv2
     from util import SHARED
 
+    from vggt3_jax.cli.train import main
     from vggt3_jax.data import converters
     from vggt3_jax.data.scenes import SceneData, write_scene
-    from vggt3_jax.train.cli import main
 
     dtu, holo = os.path.join(SHARED, "data", "dtu_scan65_idr"), os.path.join(SHARED, "data", "dvmvs_hololens_000")
     if not (os.path.isdir(dtu) and os.path.isdir(holo)):

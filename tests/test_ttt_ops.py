@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from vggt3_jax.config.options import resolve_steps
 from vggt3_jax.ops import ttt
-from vggt3_jax.options import resolve_steps
 
 B, N, H, D, F = 2, 37, 3, 8, 24  # odd sizes to catch axis mix-ups
 

@@ -8,9 +8,9 @@ from util import assemble_weights, load_case, rel_err
 
 import vggt3_jax
 from vggt3_jax.checkpoints.convert import check, mapping
+from vggt3_jax.checkpoints.linearization import count, linearize, trainable_mask
 from vggt3_jax.checkpoints.load import abstract_module as _abstract
-from vggt3_jax.linearization import count, linearize, trainable_mask
-from vggt3_jax.localization import Scene
+from vggt3_jax.runtime.localization import Scene
 
 
 @pytest.fixture(scope="module")

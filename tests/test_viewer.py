@@ -54,7 +54,7 @@ def folder(tmp_path_factory):
 
 
 def test_viewer_serves_the_page_the_scene_and_its_controls(folder, capsys):
-    from vggt3_jax.viewer import serve
+    from vggt3_jax.cli.viewer import serve
 
     server, view = serve(folder, port=0, block=False)
     try:
@@ -87,7 +87,7 @@ def test_viewer_serves_the_page_the_scene_and_its_controls(folder, capsys):
 
 
 def test_view_command_refuses_a_folder_without_predictions(tmp_path, capsys):
-    from vggt3_jax import cli
+    from vggt3_jax.cli.infer import infer as cli
 
     assert cli.main(["view", str(tmp_path)]) == 2
     assert "no predictions/" in capsys.readouterr().err

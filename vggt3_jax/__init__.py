@@ -5,7 +5,7 @@
     extrinsic, intrinsic = vggt3_jax.pose_encoding_to_extri_intri(preds["pose_enc"], images.shape[-2:])
 
 The public names below load on first use, so `python infer.py` can install its Ctrl-C handling
-(vggt3_jax.entry) before JAX itself is imported.
+(vggt3_jax.cli.entry) before JAX itself is imported.
 """
 
 import importlib
@@ -13,13 +13,13 @@ import importlib
 _EXPORTS = {
     "load_model": ".checkpoints.load",
     "ModelConfig": ".config", "list_presets": ".config", "preset": ".config", "resolve_config": ".config",
-    "linearize": ".linearization", "trainable_mask": ".linearization",
-    "Scene": ".localization",
+    "linearize": ".checkpoints.linearization", "trainable_mask": ".checkpoints.linearization",
+    "Scene": ".runtime.localization",
     "Model": ".model", "build_model": ".model",
     "closed_form_inverse_se3": ".ops.geometry", "extri_intri_to_pose_encoding": ".ops.geometry",
     "pose_encoding_to_extri_intri": ".ops.geometry", "unproject_depth_map_to_point_map": ".ops.geometry",
     "with_geometry": ".ops.geometry",
-    "INFER_TTT_STEPS": ".options", "TRAIN_TTT_STEPS": ".options", "RunOptions": ".options",
+    "INFER_TTT_STEPS": ".config.options", "TRAIN_TTT_STEPS": ".config.options", "RunOptions": ".config.options",
     "gather": ".parallel", "make_mesh": ".parallel",
     "Reconstruction": ".reconstruction", "reconstruct": ".reconstruction",
 }

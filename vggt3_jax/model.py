@@ -10,12 +10,12 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from . import parallel, runtime
-from .checkpoints import saved
-from .config import DTYPES, ModelConfig, resolve_config
-from .nn.layers import KeyStream
-from .nn.vggt import VGGT
-from .options import FRAMES_CHUNK, INFER_TTT_STEPS
+from vggt3_jax import parallel, runtime
+from vggt3_jax.checkpoints import saved
+from vggt3_jax.config import DTYPES, ModelConfig, resolve_config
+from vggt3_jax.config.options import FRAMES_CHUNK, INFER_TTT_STEPS
+from vggt3_jax.nn.layers import KeyStream
+from vggt3_jax.nn.vggt import VGGT
 
 
 def check_dtype(dtype: str):
@@ -96,7 +96,7 @@ class Model:
             stream_chunk: int | str | None = None, return_predictions: bool = False):
         """Fit the fast weights of every TTT layer on `images`: a Scene that `query` localizes against
         (with return_predictions, also the mapping views' predictions: (scene, preds))."""
-        from .localization import Scene
+        from vggt3_jax.runtime.localization import Scene
 
         preds, extras = runtime.run(self, "map", images, ttt_steps=ttt_steps, frames_chunk=frames_chunk, mesh=mesh,
                                     stream_chunk=stream_chunk)

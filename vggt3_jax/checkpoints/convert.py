@@ -12,7 +12,7 @@ import dataclasses
 import numpy as np
 from flax import nnx
 
-from ..nn.layers import ConvTranspose
+from vggt3_jax.nn.layers import ConvTranspose
 
 SKIPPED_PREFIXES: tuple[str, ...] = ()  # every official key maps (the track head included)
 # The official ShortConv registers one conv under two names (`self.conf = self.conv.to(...)`), so its

@@ -16,12 +16,12 @@ from typing import Any
 import numpy as np
 from flax import nnx
 
-from ..config import ModelConfig, preset, resolve_config
-from ..model import Model, check_dtype, param_dtype
-from ..nn.vggt import VGGT
-from . import saved
-from .convert import CheckpointMismatchError, check, convert, mapping
-from .readers import hub_config, read_state_dict
+from vggt3_jax.checkpoints import saved
+from vggt3_jax.checkpoints.convert import CheckpointMismatchError, check, convert, mapping
+from vggt3_jax.checkpoints.readers import hub_config, read_state_dict
+from vggt3_jax.config import ModelConfig, preset, resolve_config
+from vggt3_jax.model import Model, check_dtype, param_dtype
+from vggt3_jax.nn.vggt import VGGT
 
 log = logging.getLogger("vggt3_jax")
 AUTO_PRESETS = ("vggt_1b", "vggt3_1b", "tiny", "tiny_ttt", "tiny_track")  # tried in order when the weights decide
@@ -53,7 +53,7 @@ def matches(cfg: ModelConfig, shapes: dict) -> bool:
 
 def _variant_for_keys(cfg: ModelConfig, shapes: dict) -> ModelConfig:
     """cfg with the heads and global mixer the checkpoint's keys say it has."""
-    from ..linearization import ttt_config
+    from vggt3_jax.checkpoints.linearization import ttt_config
 
     heads = ("camera_head", "depth_head", "point_head", "track_head")
     has = {h: any(k.startswith(h + ".") for k in shapes) for h in heads}
@@ -82,7 +82,7 @@ def _config_for(path: str, config: Any, state_dict) -> ModelConfig:
     hub = hub_config(path) if os.path.isdir(path) else None
     if hub is None:
         return detect_config(state_dict)
-    from ..official_config import from_hub_config
+    from vggt3_jax.config.official import from_hub_config
 
     cfg, why = from_hub_config(hub)
     shapes = dict(state_dict.shapes)

@@ -7,7 +7,7 @@ import os
 
 import numpy as np
 
-from .torch_zip import is_torch_zip, read_torch_zip
+from vggt3_jax.checkpoints.torch_zip import is_torch_zip, read_torch_zip
 
 WEIGHT_NAMES = ("model.safetensors", "model.pt", "pytorch_model.bin", "model.pth")
 TORCH_HINT = "pip install 'vggt3-jax[torch]' (or: pip install torch)"

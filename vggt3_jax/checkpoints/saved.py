@@ -16,7 +16,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
-from ..atomic import replaced_dir, write_json
+from vggt3_jax.io.atomic import replaced_dir, write_json
 
 MARKER = "vggt3_jax.json"
 FORMAT_VERSION = 1

@@ -17,8 +17,8 @@ import os
 import cv2
 import numpy as np
 
-from .images import InputError, read_image
-from .scenes import SceneData
+from vggt3_jax.data.images import InputError, read_image
+from vggt3_jax.data.scenes import SceneData
 
 FLIP_XY = np.diag([-1.0, -1.0, 1.0])  # PyTorch3D camera axes (x left, y up) -> OpenCV (x right, y down)
 

@@ -8,8 +8,8 @@ import os
 import cv2
 import numpy as np
 
-from .images import IMAGE_EXTS, InputError, read_image
-from .scenes import SceneData
+from vggt3_jax.data.images import IMAGE_EXTS, InputError, read_image
+from vggt3_jax.data.scenes import SceneData
 
 
 def from_colmap(sparse_dir: str, image_dir: str, depth_dir: str | None = None, depth_scale: float = 1.0,

@@ -12,7 +12,7 @@ import os
 import cv2
 import numpy as np
 
-from .images import TARGET, Frame
+from vggt3_jax.data.images import TARGET, Frame
 
 PATCH = 14
 
@@ -118,7 +118,7 @@ def load_images_to(paths, path: str, mode: str = "crop", fps: float = 1.0, targe
     Each image is preprocessed as it is decoded and parked in a scratch file beside `path`; a second
     pass pads mixed sizes as `stack` does. Host memory holds one image at a time.
     """
-    from ..store import DiskArray
+    from vggt3_jax.io.store import DiskArray
 
     decoded = _decoded(paths, fps, progress)
     scratch = path + ".parts"
@@ -149,7 +149,7 @@ def _decoded(paths, fps: float, progress: bool):
     inputs are listed now, before anything is written beside them)."""
     from tqdm import tqdm
 
-    from .images import VIDEO_EXTS, list_inputs, read_image, read_video
+    from vggt3_jax.data.images import VIDEO_EXTS, list_inputs, read_image, read_video
 
     files, _ = list_inputs(paths)
 

@@ -24,9 +24,9 @@ import os
 import cv2
 import numpy as np
 
-from ..atomic import staged_dir, write_json
-from .images import InputError, read_image
-from .npy import load_npy
+from vggt3_jax.data.images import InputError, read_image
+from vggt3_jax.data.npy import load_npy
+from vggt3_jax.io.atomic import staged_dir, write_json
 
 FORMAT, VERSION = "vggt3-scene", 1
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .scenes import SceneData
+from vggt3_jax.data.scenes import SceneData
 
 
 def _ray_box(o, d, lo, hi, inside: bool):

@@ -14,9 +14,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..data.scenes import SceneData
-from ..options import INFER_TTT_STEPS
-from . import metrics
+from vggt3_jax.config.options import INFER_TTT_STEPS
+from vggt3_jax.data.scenes import SceneData
+from vggt3_jax.eval import metrics
 
 PATCH = 14
 UNITS_PER_METRE = {"m": 1.0, "mm": 1000.0, "cm": 100.0}  # localization thresholds are 10 / 20 cm

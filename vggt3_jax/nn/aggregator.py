@@ -7,14 +7,14 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from .. import parallel
-from ..config import ModelConfig
-from ..ops.rope import patch_positions
-from ..options import MixArgs, RunOptions
-from .blocks import Attention, Block
-from .dino import DinoVisionTransformer
-from .layers import Precision
-from .mixers import make_global_mixer
+from vggt3_jax import parallel
+from vggt3_jax.config import ModelConfig
+from vggt3_jax.config.options import MixArgs, RunOptions
+from vggt3_jax.nn.blocks import Attention, Block
+from vggt3_jax.nn.dino import DinoVisionTransformer
+from vggt3_jax.nn.layers import Precision
+from vggt3_jax.nn.mixers import make_global_mixer
+from vggt3_jax.ops.rope import patch_positions
 
 # ImageNet statistics; float32 values as the official (non-persistent) buffers hold them
 _RESNET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)

@@ -7,10 +7,10 @@ import math
 import jax.numpy as jnp
 from flax import nnx
 
-from ..ops.attention import entropy_scale, sdpa
-from ..ops.rope import rope_2d
-from ..options import MixArgs
-from .layers import LayerScale, Mlp, Precision, layer_norm, linear
+from vggt3_jax.config.options import MixArgs
+from vggt3_jax.nn.layers import LayerScale, Mlp, Precision, layer_norm, linear
+from vggt3_jax.ops.attention import entropy_scale, sdpa
+from vggt3_jax.ops.rope import rope_2d
 
 
 class Attention(nnx.Module):

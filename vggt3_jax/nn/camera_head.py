@@ -6,11 +6,11 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from ..config import CameraHeadConfig
-from ..ops.activations import activate_pose
-from ..options import MixArgs
-from .blocks import Attention, Block
-from .layers import Mlp, Precision, layer_norm, linear
+from vggt3_jax.config import CameraHeadConfig
+from vggt3_jax.config.options import MixArgs
+from vggt3_jax.nn.blocks import Attention, Block
+from vggt3_jax.nn.layers import Mlp, Precision, layer_norm, linear
+from vggt3_jax.ops.activations import activate_pose
 
 POSE_DIM = 9  # absT_quaR_FoV
 

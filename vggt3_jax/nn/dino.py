@@ -5,10 +5,10 @@ from __future__ import annotations
 import jax.numpy as jnp
 from flax import nnx
 
-from ..config import DinoConfig
-from ..ops.resize import resize_bicubic_antialias
-from .blocks import Attention, Block
-from .layers import Precision, layer_norm
+from vggt3_jax.config import DinoConfig
+from vggt3_jax.nn.blocks import Attention, Block
+from vggt3_jax.nn.layers import Precision, layer_norm
+from vggt3_jax.ops.resize import resize_bicubic_antialias
 
 
 class PatchEmbed(nnx.Module):

@@ -7,11 +7,11 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from ..config import DPTHeadConfig
-from ..ops.activations import activate_head
-from ..ops.posembed import uv_sincos_embed
-from ..ops.resize import resize_bilinear_align_corners
-from .layers import ConvTranspose, Precision, conv, layer_norm
+from vggt3_jax.config import DPTHeadConfig
+from vggt3_jax.nn.layers import ConvTranspose, Precision, conv, layer_norm
+from vggt3_jax.ops.activations import activate_head
+from vggt3_jax.ops.posembed import uv_sincos_embed
+from vggt3_jax.ops.resize import resize_bilinear_align_corners
 
 
 class ResidualConvUnit(nnx.Module):

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from ..ops.conv import conv_general_dilated
+from vggt3_jax.ops.conv import conv_general_dilated
 
 
 class KeyStream:

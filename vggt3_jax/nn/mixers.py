@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from flax import nnx
 
-from ..config import AggregatorConfig, MixerConfig
-from .blocks import Attention
-from .layers import Precision
-from .ttt_attention import FastWeightAttention
+from vggt3_jax.config import AggregatorConfig, MixerConfig
+from vggt3_jax.nn.blocks import Attention
+from vggt3_jax.nn.layers import Precision
+from vggt3_jax.nn.ttt_attention import FastWeightAttention
 
 
 def make_global_mixer(agg: AggregatorConfig, mixer: MixerConfig, prec: Precision, rngs: nnx.Rngs) -> nnx.Module:

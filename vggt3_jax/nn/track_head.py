@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from flax import nnx
 
-from ..config import TrackHeadConfig
-from .dpt import DPTHead
-from .layers import Precision
-from .tracker import BaseTrackerPredictor
+from vggt3_jax.config import TrackHeadConfig
+from vggt3_jax.nn.dpt import DPTHead
+from vggt3_jax.nn.layers import Precision
+from vggt3_jax.nn.tracker import BaseTrackerPredictor
 
 
 class TrackHead(nnx.Module):

@@ -11,10 +11,10 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from ..config import TrackHeadConfig
-from ..ops import tracking
-from ..ops.attention import sdpa
-from .layers import Mlp, Precision, layer_norm, linear
+from vggt3_jax.config import TrackHeadConfig
+from vggt3_jax.nn.layers import Mlp, Precision, layer_norm, linear
+from vggt3_jax.ops import tracking
+from vggt3_jax.ops.attention import sdpa
 
 
 class MultiheadAttention(nnx.Module):

@@ -8,13 +8,13 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from .. import parallel
-from ..config import AggregatorConfig, MixerConfig
-from ..ops import ttt
-from ..ops.conv import conv_general_dilated
-from ..ops.rope import rope_2d
-from ..options import MixArgs
-from .layers import Precision, linear
+from vggt3_jax import parallel
+from vggt3_jax.config import AggregatorConfig, MixerConfig
+from vggt3_jax.config.options import MixArgs
+from vggt3_jax.nn.layers import Precision, linear
+from vggt3_jax.ops import ttt
+from vggt3_jax.ops.conv import conv_general_dilated
+from vggt3_jax.ops.rope import rope_2d
 
 
 class FastWeightBuffer(nnx.Variable):

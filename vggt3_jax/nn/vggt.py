@@ -4,14 +4,14 @@ from __future__ import annotations
 
 from flax import nnx
 
-from .. import parallel
-from ..config import ModelConfig
-from ..options import RunOptions
-from .aggregator import Aggregator
-from .camera_head import CameraHead
-from .dpt import DPTHead
-from .layers import KeyStream, Precision
-from .track_head import TrackHead
+from vggt3_jax import parallel
+from vggt3_jax.config import ModelConfig
+from vggt3_jax.config.options import RunOptions
+from vggt3_jax.nn.aggregator import Aggregator
+from vggt3_jax.nn.camera_head import CameraHead
+from vggt3_jax.nn.dpt import DPTHead
+from vggt3_jax.nn.layers import KeyStream, Precision
+from vggt3_jax.nn.track_head import TrackHead
 
 
 class VGGT(nnx.Module):

@@ -15,11 +15,11 @@ import os
 
 import numpy as np
 
-from ..atomic import atomic_file
-from ..data.npy import load_npy
-from ..data.scenes import SceneData, open_scene
-from ..eval.protocols import unproject
-from .augment import check_shape_args, crop_box, crop_resize, sample_shape
+from vggt3_jax.data.npy import load_npy
+from vggt3_jax.data.scenes import SceneData, open_scene
+from vggt3_jax.eval.protocols import unproject
+from vggt3_jax.io.atomic import atomic_file
+from vggt3_jax.train.augment import check_shape_args, crop_box, crop_resize, sample_shape
 
 
 def covisibility(scene: SceneData, stride: int = 2, tol: float = 0.05) -> np.ndarray:

@@ -18,13 +18,13 @@ from flax import nnx
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from .. import parallel, runtime
-from ..atomic import atomic_file, raise_if_interrupted
-from ..checkpoints.load import load_model
-from ..model import Model, build_model
-from .data import Batches
-from .pipeline import Share, pipeline
-from .step import TrainConfig, schedule, shared_step, split
+from vggt3_jax import parallel, runtime
+from vggt3_jax.checkpoints.load import load_model
+from vggt3_jax.io.atomic import atomic_file, raise_if_interrupted
+from vggt3_jax.model import Model, build_model
+from vggt3_jax.train.data import Batches
+from vggt3_jax.train.pipeline import Share, pipeline
+from vggt3_jax.train.step import TrainConfig, schedule, shared_step, split
 
 
 class NonFiniteLoss(RuntimeError):
@@ -36,8 +36,8 @@ def init_model(init: str, config, seed: int = 0, mixer: str = "ttt") -> Model:
 
     From scratch the global mixer is `mixer` (ttt, or a softmax variant for the VGGT baseline).
     """
-    from ..config import MixerConfig, resolve_config
-    from ..linearization import linearize, ttt_config
+    from vggt3_jax.checkpoints.linearization import linearize, ttt_config
+    from vggt3_jax.config import MixerConfig, resolve_config
 
     if init == "scratch":
         cfg = resolve_config(config)
@@ -149,7 +149,7 @@ class Trainer:
     def run(self, steps: int, progress: bool = True, log_every: int = 1) -> list[dict]:
         from tqdm import tqdm
 
-        from .monitor import Monitor
+        from vggt3_jax.train.monitor import Monitor
 
         if steps > self.cfg.steps:
             raise ValueError(f"run to step {steps}: the schedule (TrainConfig.steps) ends at {self.cfg.steps}")

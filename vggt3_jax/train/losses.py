@@ -9,7 +9,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ..ops.geometry import extri_intri_to_pose_encoding
+from vggt3_jax.ops.geometry import extri_intri_to_pose_encoding
 
 
 def normalize_gt(extrinsic, depth, intrinsic, valid):

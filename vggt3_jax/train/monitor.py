@@ -62,7 +62,7 @@ class HeldOut:
     """evaluate(model) -> {"<scene>/...": value, "mean/...": value} over held-out scene folders."""
 
     def __init__(self, folders: list[str], views: int | None = None, ttt_steps: int = 2):
-        from ..data.scenes import load_scene
+        from vggt3_jax.data.scenes import load_scene
 
         if not folders:
             raise ValueError("no held-out scenes to evaluate")
@@ -70,7 +70,7 @@ class HeldOut:
         self.views, self.ttt_steps = views, ttt_steps
 
     def __call__(self, model) -> dict:
-        from ..eval.protocols import evaluate
+        from vggt3_jax.eval.protocols import evaluate
 
         per = {name: flat(evaluate(model, sc, num_views=self.views, ttt_steps=self.ttt_steps, localization=False))
                for name, sc in self.scenes.items()}

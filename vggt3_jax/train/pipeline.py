@@ -23,7 +23,7 @@ import grain
 import numpy as np
 from absl import flags
 
-from .data import Batches
+from vggt3_jax.train.data import Batches
 
 UNBOUNDED = 2**40  # the source's length: runs are bounded by their step count, not by the data
 

@@ -10,10 +10,10 @@ import jax.numpy as jnp
 import optax
 from flax import nnx
 
-from .. import parallel, runtime
-from ..linearization import TRAINABLE
-from ..options import TRAIN_TTT_STEPS, RunOptions
-from .losses import total_loss
+from vggt3_jax import parallel, runtime
+from vggt3_jax.checkpoints.linearization import TRAINABLE
+from vggt3_jax.config.options import TRAIN_TTT_STEPS, RunOptions
+from vggt3_jax.train.losses import total_loss
 
 
 @dataclasses.dataclass(frozen=True)

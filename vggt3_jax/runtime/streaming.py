@@ -24,13 +24,13 @@ from flax import nnx
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from . import parallel
-from .nn.aggregator import frame_step, global_grad, global_step
-from .ops import ttt
-from .ops.rope import patch_positions
-from .options import MixArgs, RunOptions
-from .runtime import mesh_scope
-from .store import PaddedViews, Spill
+from vggt3_jax import parallel
+from vggt3_jax.config.options import MixArgs, RunOptions
+from vggt3_jax.io.store import PaddedViews, Spill
+from vggt3_jax.nn.aggregator import frame_step, global_grad, global_step
+from vggt3_jax.ops import ttt
+from vggt3_jax.ops.rope import patch_positions
+from vggt3_jax.runtime import mesh_scope
 
 
 @functools.partial(jax.jit, static_argnames=("fn", "graphdef", "static", "precision"))

@@ -19,7 +19,7 @@ THUMB = 160  # longest side of the images drawn on the frustums
 
 
 def _wxyz(rot: np.ndarray) -> np.ndarray:
-    from .ops.geometry import mat_to_quat
+    from vggt3_jax.ops.geometry import mat_to_quat
 
     x, y, z, w = np.asarray(mat_to_quat(rot))
     return np.array([w, x, y, z])
@@ -87,8 +87,8 @@ class SceneView:
 
 def open_scene(folder: str):
     """(reconstruction, the same with the predicted cameras when bundle adjustment refined them, or None)."""
-    from .reconstruction import Reconstruction
-    from .refine import with_cameras
+    from vggt3_jax.reconstruction import Reconstruction
+    from vggt3_jax.reconstruction.ba.refine import with_cameras
 
     rec = Reconstruction.open(folder)
     if rec.cameras_before_ba is None:

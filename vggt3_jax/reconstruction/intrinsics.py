@@ -17,7 +17,7 @@ import warnings
 
 import numpy as np
 
-from .data.images import InputError
+from vggt3_jax.data.images import InputError
 
 _FOCAL_CENTRE = {"SIMPLE_PINHOLE": (0, 0, 1, 2), "SIMPLE_RADIAL": (0, 0, 1, 2), "RADIAL": (0, 0, 1, 2),
                  "PINHOLE": (0, 1, 2, 3), "OPENCV": (0, 1, 2, 3)}  # indices of fx, fy, cx, cy in the params

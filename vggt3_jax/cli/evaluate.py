@@ -15,8 +15,16 @@ import time
 
 import numpy as np
 
-from ..atomic import write_json
-from ..cli_common import UsageError, add_run_args, parse_chunk, parse_mesh, parse_steps, run_command, with_mixer
+from vggt3_jax.cli.common import (
+    UsageError,
+    add_run_args,
+    parse_chunk,
+    parse_mesh,
+    parse_steps,
+    run_command,
+    with_mixer,
+)
+from vggt3_jax.io.atomic import write_json
 
 
 def _flat(d: dict, prefix: str = "") -> dict:
@@ -48,10 +56,9 @@ def overall(results: dict) -> dict:
 
 def cmd_run(args) -> int:
     import vggt3_jax
-    from vggt3_jax import export
     from vggt3_jax.data.scenes import load_scene
-
-    from .protocols import evaluate
+    from vggt3_jax.eval.protocols import evaluate
+    from vggt3_jax.io import export
 
     export.check_writable(args.output)
     chunk = parse_chunk(args.stream_chunk)

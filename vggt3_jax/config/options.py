@@ -11,7 +11,7 @@ import dataclasses
 
 import jax
 
-from .parallel import Layout
+from vggt3_jax.parallel import Layout
 
 INFER_TTT_STEPS = 2  # inner TTT steps at inference: the official setting
 TRAIN_TTT_STEPS = 1  # inner TTT steps in training: the official recipe

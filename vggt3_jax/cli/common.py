@@ -2,7 +2,7 @@
 
 A user error (a bad path, image, checkpoint, argument or scene) ends with one line on stderr naming the
 culprit and what was expected and exit code 2; Ctrl-C ends with one line and exit code 130. Outputs
-are staged (vggt3_jax.atomic), so neither leaves partial files. VGGT3_DEBUG=1 shows the traceback.
+are staged (vggt3_jax.io.atomic), so neither leaves partial files. VGGT3_DEBUG=1 shows the traceback.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import os
 import sys
 import warnings
 
-from .options import INFER_TTT_STEPS, TTT_STEP_CHOICES
+from vggt3_jax.config.options import INFER_TTT_STEPS, TTT_STEP_CHOICES
 
 
 class UsageError(ValueError):
@@ -20,7 +20,7 @@ class UsageError(ValueError):
 
 def add_run_args(p, *, checkpoint_help: str, checkpoint_required: bool = False):
     """The model and execution options every command that runs the network takes."""
-    from .config import MIXERS
+    from vggt3_jax.config import MIXERS
 
     p.add_argument("--checkpoint", help=checkpoint_help, required=checkpoint_required)
     p.add_argument("--config", help="preset name or JSON file (as load_model takes it)")
@@ -45,7 +45,7 @@ def parse_chunk(text: str | None):
 def parse_mesh(spec: str | None):
     if not spec:
         return None
-    from .parallel import mesh_from_spec
+    from vggt3_jax.parallel import mesh_from_spec
 
     return mesh_from_spec(spec)  # a bad spec: a ValueError naming --mesh, reported as one line
 
@@ -67,8 +67,8 @@ def with_mixer(model, mixer: str | None, source: str):
 
 
 def user_errors() -> tuple:
-    from .checkpoints.convert import CheckpointMismatchError
-    from .data.images import InputError
+    from vggt3_jax.checkpoints.convert import CheckpointMismatchError
+    from vggt3_jax.data.images import InputError
 
     return (InputError, UsageError, CheckpointMismatchError, FileNotFoundError, FileExistsError, ImportError,
             ValueError, MemoryError)
@@ -76,7 +76,7 @@ def user_errors() -> tuple:
 
 def run_command(fn, args, extra_errors: tuple = (), interrupted: str = "nothing was written") -> int:
     """fn(args) -> exit code, with the shared one-line error reporting (`interrupted`: what Ctrl-C left)."""
-    from .atomic import INTERRUPTED, install_interrupt_handler, raise_if_interrupted
+    from vggt3_jax.io.atomic import INTERRUPTED, install_interrupt_handler, raise_if_interrupted
 
     install_interrupt_handler()
     fmt = warnings.formatwarning
@@ -105,7 +105,7 @@ def run_command(fn, args, extra_errors: tuple = (), interrupted: str = "nothing 
 
 
 def _exit_interrupted(what: str):
-    from .atomic import interrupted_line, quiet_stderr
+    from vggt3_jax.io.atomic import interrupted_line, quiet_stderr
 
     quiet_stderr()  # (the SIGINT handler already has) library threads still unwinding print nothing more
     interrupted_line(f"interrupted: {what}")

@@ -17,8 +17,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .atomic import atomic_file
-from .ops.ttt import FastWeights
+from vggt3_jax.io.atomic import atomic_file
+from vggt3_jax.ops.ttt import FastWeights
 
 SCENE_FORMAT = 1
 
@@ -38,7 +38,7 @@ class Scene:
     def from_run(cls, model, preds: dict, extras: dict) -> Scene:
         """The scene a `map` run fitted: its fast weights, camera tokens and poses, as host arrays (a
         sharded or multi-host map gives every process the whole scene; `query` needs no mesh)."""
-        from .parallel import gather
+        from vggt3_jax.parallel import gather
 
         weights, cam, pose = gather((list(extras["fast_weights"]), extras["cam_tokens"], preds["pose_enc"]))
         return cls([FastWeights(*w) for w in weights], cam, pose, model.config.to_dict(),

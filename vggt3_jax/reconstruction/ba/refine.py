@@ -1,9 +1,9 @@
 """Bundle adjustment of a reconstruction's cameras (pycolmap), from correspondences checked against the
 predicted geometry.
 
-Correspondences (vggt3_jax.matching): SIFT features matched across the views to compare, kept where
+Correspondences (vggt3_jax.reconstruction.ba.matching): SIFT features matched across the views to compare, kept where
 a RANSAC epipolar geometry and the predicted depth agree; tracks join the matches across views. With a
-model that has a track head, its tracks replace SIFT (vggt3_jax.tracks), checked the same way. The
+model that has a track head, its tracks replace SIFT (vggt3_jax.reconstruction.ba.tracks), checked the same way. The
 largest group of views connected by tracks is adjusted; each 3-D point starts triangulated from the
 predicted cameras (or, for narrow baselines, lifted with the predicted depth). pycolmap's bundle
 adjustment (Cauchy loss, gauge fixed by two cameras) refines poses, focal lengths (unless fixed) and
@@ -22,8 +22,8 @@ import sys
 
 import numpy as np
 
-from .data.preprocess import intrinsics_to_model, intrinsics_to_original
-from .matching import correspondences, largest_component, lift, project, triangulate
+from vggt3_jax.data.preprocess import intrinsics_to_model, intrinsics_to_original
+from vggt3_jax.reconstruction.ba.matching import correspondences, largest_component, lift, project, triangulate
 
 
 @dataclasses.dataclass
@@ -169,7 +169,7 @@ def with_intrinsics(rec, K_orig):
 def with_cameras(rec, extrinsic, intrinsic):
     """`rec` with these cameras ([S, 3, 4] camera-from-world, [S, 3, 3] at model size) and the outputs
     that depend on them (pose encoding, points from depth) recomputed."""
-    from .ops.geometry import extri_intri_to_pose_encoding, unproject_depth_map_to_point_map
+    from vggt3_jax.ops.geometry import extri_intri_to_pose_encoding, unproject_depth_map_to_point_map
 
     p = dict(rec.predictions)
     p["extrinsic"], p["intrinsic"] = np.asarray(extrinsic, np.float32), np.asarray(intrinsic, np.float32)
@@ -186,7 +186,7 @@ def refine(rec, *, intrinsics=None, fix_intrinsics: bool | None = None, max_feat
     """Bundle-adjusted cameras for `rec` -> (a new Reconstruction, RefineReport). See the module docstring.
 
     tracker: correspondences from a track head (`tracks.model_tracker`) instead of SIFT: `track_points`
-    corners in each of `track_queries` query views, followed through every view (`vggt3_jax.tracks`).
+    corners in each of `track_queries` query views, followed through every view (`vggt3_jax.reconstruction.ba.tracks`).
 
     intrinsics: known K at the original image size ([3, 3] or [S, 3, 3]); they replace the predicted
     ones and stay fixed (fix_intrinsics defaults to True with them, False without).
@@ -210,7 +210,7 @@ def refine(rec, *, intrinsics=None, fix_intrinsics: bool | None = None, max_feat
     if tracker is None:
         kps, kps_m, tracks = correspondences(rec, max_features, max_pairs, thresh, epipolar)
     else:
-        from .tracks import correspondences as tracked
+        from vggt3_jax.reconstruction.ba.tracks import correspondences as tracked
 
         kps, kps_m, tracks = tracked(rec, tracker, queries=track_queries, max_points=track_points,
                                      thresh_px=thresh, epipolar_px=epipolar)

@@ -40,9 +40,9 @@ def free_device_bytes(device=None) -> int:
 
 def footprint(model, mode: str, images, views: int, *, mesh=None, **kw) -> int:
     """Compiled device bytes of one in-memory call on `views` views per device (images' b, h, w)."""
-    from .parallel import mesh_multiples
-    from .runtime import lower
-    from .streaming import compiled_bytes
+    from vggt3_jax.parallel import mesh_multiples
+    from vggt3_jax.runtime import lower
+    from vggt3_jax.runtime.streaming import compiled_bytes
 
     b, _, c, h, w = np.shape(images)
     probe = jax.ShapeDtypeStruct((b, views * mesh_multiples(mesh)[1], c, h, w), np.float32)
@@ -56,7 +56,7 @@ def choose_chunk(model, mode: str, images, *, mesh=None, budget: int | None = No
     in the views from the footprints at 1 and 2 views; it shrinks until its compiled footprint fits.
     Raises MemoryError when even one view per step does not fit.
     """
-    from .parallel import mesh_multiples
+    from vggt3_jax.parallel import mesh_multiples
 
     kw.pop("view_mask", None)  # the probes have their own view counts; every probe view is real
     if model.config.mixer.kind != "ttt":  # softmax attends over all views at once: it cannot stream

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 
-from .config import (
+from vggt3_jax.config.presets import preset
+from vggt3_jax.config.schema import (
     AggregatorConfig,
     CameraHeadConfig,
     DinoConfig,
@@ -12,7 +13,6 @@ from .config import (
     MixerConfig,
     ModelConfig,
     TrackHeadConfig,
-    preset,
 )
 
 _DEFAULT_LAYERS = (4, 11, 17, 23)

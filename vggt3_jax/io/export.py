@@ -11,7 +11,7 @@ import os
 import cv2
 import numpy as np
 
-from .atomic import replaced_dir, staged_dir, write_json  # noqa: F401  (the exports' writers)
+from vggt3_jax.io.atomic import replaced_dir, staged_dir, write_json  # noqa: F401  (the exports' writers)
 
 staged_output = staged_dir  # the folder writer of every export
 
@@ -22,7 +22,7 @@ def check_writable(out_dir: str, overwrite: bool | None = None):
     overwrite=False (the reconstruct command): an existing non-empty folder is refused; True: it will be
     replaced whole; None: files are added to an existing folder (localize, evaluate).
     """
-    from .data.images import InputError
+    from vggt3_jax.data.images import InputError
 
     out_dir = os.path.abspath(out_dir)
     if os.path.isfile(out_dir):
@@ -140,7 +140,7 @@ def write_original_images(folder: str, frames, model_images) -> None:
     import re
     import shutil
 
-    from .data.images import VIDEO_EXTS, read_image
+    from vggt3_jax.data.images import VIDEO_EXTS, read_image
 
     os.makedirs(folder, exist_ok=True)
     videos: dict = {}

@@ -27,7 +27,7 @@ import shutil
 
 import numpy as np
 
-from .store import DiskArray
+from vggt3_jax.io.store import DiskArray
 
 SMALL_KEYS = ("pose_enc", "extrinsic", "intrinsic")  # a few floats per view: read into memory
 SCRATCH = ".scratch"
@@ -76,13 +76,13 @@ class OutputSink:
 
 
 def write_frames(folder: str, frames) -> None:
-    from .atomic import write_json
+    from vggt3_jax.io.atomic import write_json
 
     write_json(os.path.join(folder, "frames.json"), {"frames": [dataclasses.asdict(f) for f in frames]})
 
 
 def read_frames(folder: str) -> list:
-    from .data.images import Frame
+    from vggt3_jax.data.images import Frame
 
     with open(os.path.join(folder, "frames.json")) as f:
         return [Frame(d["name"], d["source"], tuple(d["orig_hw"]), tuple(d["offset_xy"]), tuple(d["scale_xy"]))
@@ -103,9 +103,10 @@ def open_predictions(folder: str) -> dict:
 def reconstruct_to_disk(model, images, output_dir: str, *, overwrite: bool, mode: str, ttt_steps, mesh,
                         stream_chunk, fps: float, size: int, progress: bool):
     """`reconstruct(..., output_dir=)`: images, predictions and geometry into output_dir/predictions/."""
-    from . import export, runtime
-    from .localization import Scene
-    from .reconstruction import Reconstruction, load_inputs
+    from vggt3_jax import runtime
+    from vggt3_jax.io import export
+    from vggt3_jax.reconstruction import Reconstruction, load_inputs
+    from vggt3_jax.runtime.localization import Scene
 
     export.check_writable(output_dir, overwrite)
     with export.replaced_dir(output_dir, overwrite=True) as tmp:
@@ -131,7 +132,7 @@ def reconstruct_to_disk(model, images, output_dir: str, *, overwrite: bool, mode
 
 def _geometry(sink: OutputSink, pose_enc, hw) -> None:
     """extrinsic, intrinsic and world_points_from_depth (as `with_geometry`), a block of views at a time."""
-    from .ops.geometry import pose_encoding_to_extri_intri, unproject_depth_map_to_point_map
+    from vggt3_jax.ops.geometry import pose_encoding_to_extri_intri, unproject_depth_map_to_point_map
 
     ext, K = (np.asarray(a) for a in pose_encoding_to_extri_intri(pose_enc, hw))
     for k, v in (("pose_enc", pose_enc), ("extrinsic", ext), ("intrinsic", K)):

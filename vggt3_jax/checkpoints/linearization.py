@@ -15,10 +15,10 @@ import re
 import jax
 from flax import nnx
 
-from .config import MixerConfig, ModelConfig
-from .model import Model
-from .nn.layers import KeyStream
-from .nn.vggt import VGGT
+from vggt3_jax.config import MixerConfig, ModelConfig
+from vggt3_jax.model import Model
+from vggt3_jax.nn.layers import KeyStream
+from vggt3_jax.nn.vggt import VGGT
 
 TRAINABLE = re.compile(r"^aggregator/global_blocks/\d+/attn/(qkv|proj|lr_fc|short_conv_qkv)/")
 
@@ -39,7 +39,7 @@ def _path(p) -> str:
 
 def linearize(source, config=None, *, seed: int = 0, dtype: str = "float32") -> Model:
     """A VGG-T³ Model initialised from a VGGT Model or checkpoint path (`load_model` formats)."""
-    from .checkpoints.load import load_model
+    from vggt3_jax.checkpoints.load import load_model
 
     vggt = source if isinstance(source, Model) else load_model(source, config, dtype=dtype, progress=False)
     if vggt.config.mixer.kind == "ttt":

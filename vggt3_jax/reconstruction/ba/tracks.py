@@ -17,7 +17,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .matching import consistent, epipolar_inliers, to_original
+from vggt3_jax.reconstruction.ba.matching import consistent, epipolar_inliers, to_original
 
 
 def query_views(num_views: int, count: int) -> list[int]:

@@ -13,7 +13,15 @@ import resource
 import sys
 import time
 
-from .cli_common import UsageError, add_run_args, parse_chunk, parse_mesh, parse_steps, run_command, with_mixer
+from vggt3_jax.cli.common import (
+    UsageError,
+    add_run_args,
+    parse_chunk,
+    parse_mesh,
+    parse_steps,
+    run_command,
+    with_mixer,
+)
 
 COMMANDS = ("reconstruct", "localize", "convert", "view")
 DEMO_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "demo")  # model/ and example/
@@ -115,8 +123,8 @@ def cmd_reconstruct(args) -> int:
     import trimesh  # noqa: F401
 
     import vggt3_jax
-    from vggt3_jax import export
     from vggt3_jax.data import list_inputs
+    from vggt3_jax.io import export
 
     if not args.inputs:
         if not os.path.isdir(os.path.join(DEMO_DIR, "example")):
@@ -166,7 +174,7 @@ def _check_camera_args(args):
 
 
 def _known_intrinsics(args, frames):
-    from vggt3_jax.intrinsics import from_focal, read_intrinsics
+    from vggt3_jax.reconstruction.intrinsics import from_focal, read_intrinsics
 
     if args.intrinsics:
         return read_intrinsics(args.intrinsics, frames)
@@ -194,8 +202,8 @@ def cmd_localize(args) -> int:
     import numpy as np
 
     import vggt3_jax
-    from vggt3_jax import export
     from vggt3_jax.data import load_images
+    from vggt3_jax.io import export
     from vggt3_jax.reconstruction import check_finite
 
     path = os.path.join(args.scene, "scene.npz") if os.path.isdir(args.scene) else args.scene
@@ -241,7 +249,7 @@ def cmd_view(args) -> int:
         import viser  # noqa: F401
     except ImportError:
         raise UsageError("the viewer needs viser: pip install 'vggt3-jax[view]'") from None
-    from vggt3_jax.viewer import serve
+    from vggt3_jax.cli.viewer import serve
 
     if not 0 <= args.port <= 65535:
         raise UsageError(f"--port {args.port}: expected a port number in 0-65535")

@@ -1,4 +1,4 @@
-"""Frozen dataclass configs for VGGT / VGG-T³, preset lookup and the official JSON format.
+"""Frozen dataclass configs for VGGT / VGG-T³: what the network is.
 
 Architecture lives here; execution options (steps, mesh, streaming) are call arguments.
 Field names follow the official constructor arguments so official JSON maps one to one.
@@ -7,12 +7,7 @@ Field names follow the official constructor arguments so official JSON maps one 
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
-import json
-import os
-import sys
 from dataclasses import dataclass, field
-from typing import Any
 
 DTYPES = ("float32", "bfloat16", "float64")
 MIXERS = ("softmax", "softmax_entropy", "ttt")
@@ -188,77 +183,3 @@ class ModelConfig:
                 v = subs[k](**{f: tuple(x) if isinstance(x, list) else x for f, x in v.items()})
             kw[k] = v
         return cls(**kw)
-
-
-def _preset_dir() -> str:
-    """The preset files: the repository's top-level configs/ (source and editable installs) or their copy
-    installed as vggt3_jax/presets (wheels). Loaded by path: no top-level `configs` package is installed,
-    so nothing can clash with another package of that name, and vggt3_jax never imports it by name."""
-    here = os.path.dirname(os.path.abspath(__file__))
-    for folder in (os.path.join(here, "presets"), os.path.join(os.path.dirname(here), "configs")):
-        if os.path.isfile(os.path.join(folder, "vggt3_1b.py")):
-            return folder
-    raise RuntimeError(f"no preset folder next to {here} (expected ../configs or presets/)")
-
-
-def list_presets() -> list[str]:
-    return sorted(f[:-3] for f in os.listdir(_preset_dir()) if f.endswith(".py") and not f.startswith("_"))
-
-
-def preset_module(name: str):
-    """The preset file `configs/<name>.py` as a module (cached)."""
-    names = list_presets()
-    if name not in names:
-        raise ValueError(f"unknown config preset {name!r}; available: {', '.join(names)}")
-    key = f"vggt3_jax._presets.{name}"
-    if key not in sys.modules:
-        spec = importlib.util.spec_from_file_location(key, os.path.join(_preset_dir(), f"{name}.py"))
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[key] = mod
-        spec.loader.exec_module(mod)
-    return sys.modules[key]
-
-
-def preset(name: str, **kw) -> ModelConfig:
-    """A named preset (tiny, vggt_1b, ...): `configs/<name>.py`'s config(**kw)."""
-    return preset_module(name).config(**kw)
-
-
-def resolve_config(config: Any) -> ModelConfig:
-    """A ModelConfig from a config object, a preset name, or a JSON file path."""
-    if isinstance(config, ModelConfig):
-        return config
-    if isinstance(config, dict):
-        return from_json_dict(config)
-    if isinstance(config, (str, os.PathLike)):
-        s = os.fspath(config)
-        if s.endswith(".json") or os.path.sep in s or os.path.isfile(s):
-            if not os.path.isfile(s):
-                raise FileNotFoundError(f"config file {s!r} does not exist")
-            with open(s) as f:
-                try:
-                    d = json.load(f)
-                except json.JSONDecodeError as e:
-                    raise ValueError(f"config file {s!r} is not valid JSON: {e}") from None
-            return from_json_dict(d, source=s)
-        return preset(s)
-    raise TypeError(f"config must be a ModelConfig, a preset name or a JSON path, got {type(config).__name__}")
-
-
-def from_json_dict(d: dict, source: str = "<dict>") -> ModelConfig:
-    """Our own `ModelConfig.to_dict()` JSON, or official constructor arguments (fixture / hub format)."""
-    if "dino" in d and "mixer" in d:
-        return ModelConfig.from_dict(d)
-    if "aggregator" in d:
-        from .official_config import from_official
-
-        return from_official(d)
-    if {"embed_dim", "img_size", "global_attn_class"} & set(d):  # VGGT.__init__ kwargs of a hub config.json
-        from .official_config import from_hub_config
-
-        cfg, why = from_hub_config(d)
-        if cfg is None:
-            raise ValueError(f"config {source}: {why}; pass a preset name or our ModelConfig JSON instead")
-        return cfg
-    raise ValueError(f"config {source}: expected our ModelConfig JSON or official constructor arguments "
-                     f"(keys 'aggregator', 'camera_head', ... or 'img_size', 'embed_dim'); got keys {sorted(d)}")

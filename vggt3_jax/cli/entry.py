@@ -10,7 +10,7 @@ import os
 import signal
 import sys
 
-COMMANDS = {"infer": "vggt3_jax.cli", "eval": "vggt3_jax.eval.cli", "train": "vggt3_jax.train.cli"}
+COMMANDS = {"infer": "vggt3_jax.cli.infer", "eval": "vggt3_jax.cli.evaluate", "train": "vggt3_jax.cli.train"}
 
 
 def _exit_interrupted(signum=None, frame=None):

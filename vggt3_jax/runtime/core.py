@@ -5,7 +5,7 @@
     place     weights once per mesh or device (cached on the Model), inputs with explicit transfers
     forward   the traceable network for a mode; the jitted `_apply` and the training loss both call it
     run       prepare -> place -> one jitted apply (or the same network streamed over host
-              minibatches, vggt3_jax.streaming) -> padding dropped
+              minibatches, vggt3_jax.runtime.streaming) -> padding dropped
 
 The precision policy is the config's (`ModelConfig.matmul_precision`), applied inside `forward`, so
 inference and training trace the same matmuls.
@@ -24,8 +24,8 @@ from flax import nnx
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from . import parallel
-from .options import FRAMES_CHUNK, INFER_TTT_STEPS, RunOptions, resolve_steps
+from vggt3_jax import parallel
+from vggt3_jax.config.options import FRAMES_CHUNK, INFER_TTT_STEPS, RunOptions, resolve_steps
 
 MODES = ("predict", "map", "query")
 
@@ -89,7 +89,7 @@ def validate_images(images, patch_size: int):
     """[S,3,H,W] or [B,S,3,H,W] float images in [0, 1] -> 5-D (host numpy or the caller's jax Array;
     a 5-D jax.ShapeDtypeStruct is checked by shape and dtype only; on-disk images, a `store.DiskArray`
     [S,3,H,W] as `load_images_to` writes, become a `store.PaddedViews` read only when streamed)."""
-    from .store import DiskArray, PaddedViews
+    from vggt3_jax.io.store import DiskArray, PaddedViews
 
     if isinstance(images, DiskArray):
         images = PaddedViews(images, len(images))
@@ -229,7 +229,7 @@ def run(model, mode: str, images, *, mesh=None, stream_chunk=None, stats: dict |
     if stream_chunk == "auto" and kw.get("query_points") is not None:
         _track_inputs(model, mode, stream_chunk, kw["query_points"], validate_images(images, model.config.patch_size))
     if stream_chunk == "auto":
-        from .budget import choose_chunk
+        from vggt3_jax.runtime.budget import choose_chunk
 
         stream_chunk = choose_chunk(model, mode, validate_images(images, model.config.patch_size), mesh=mesh,
                                     budget=memory_budget, **kw)
@@ -237,7 +237,7 @@ def run(model, mode: str, images, *, mesh=None, stream_chunk=None, stats: dict |
         stats["stream_chunk"] = stream_chunk
     prep = prepare(model, mode, images, mesh=mesh, stream_chunk=stream_chunk, **kw)
     if stream_chunk is not None:
-        from .streaming import stream
+        from vggt3_jax.runtime.streaming import stream
 
         preds, extras = stream(model, mode, prep.inputs, stream_chunk, prep.opts, mesh, stats, sink, host_offload)
     else:

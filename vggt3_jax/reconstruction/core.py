@@ -7,10 +7,10 @@ import os
 
 import numpy as np
 
-from . import export, store
-from .data.images import Frame
-from .data.preprocess import intrinsics_to_original, load_images
-from .options import INFER_TTT_STEPS
+from vggt3_jax.config.options import INFER_TTT_STEPS
+from vggt3_jax.data.images import Frame
+from vggt3_jax.data.preprocess import intrinsics_to_original, load_images
+from vggt3_jax.io import export, store
 
 LAZY_MAX_POINTS = 10_000_000  # points.ply / scene.glb of an on-disk reconstruction (save's max_points)
 PERCENTILE_VALUES = 2**25  # confidences an exact percentile reads at most; beyond, evenly spaced views
@@ -34,9 +34,9 @@ class Reconstruction:
     def open(cls, folder: str) -> Reconstruction:
         """A reconstruction written by `reconstruct(..., output_dir=)` or `infer.py --out-of-core` (its
         predictions/ folder, read a view at a time) or by `save` (predictions.npz, read whole)."""
-        from .data.images import InputError
-        from .localization import Scene
-        from .sink import open_predictions, read_frames
+        from vggt3_jax.data.images import InputError
+        from vggt3_jax.io.sink import open_predictions, read_frames
+        from vggt3_jax.runtime.localization import Scene
 
         pred = os.path.join(folder, "predictions")
         scene_path, before = os.path.join(folder, "scene.npz"), os.path.join(folder, "cameras_before_ba.npz")
@@ -53,14 +53,14 @@ class Reconstruction:
                          "expected a folder written by `infer.py reconstruct` or `Reconstruction.save`")
 
     def refine(self, model=None, **kw) -> Reconstruction:
-        """Bundle-adjusted cameras (pycolmap; `vggt3_jax.refine.refine` has the options, e.g. known
+        """Bundle-adjusted cameras (pycolmap; `vggt3_jax.reconstruction.ba.refine.refine` has the options, e.g. known
         `intrinsics=` at the original size); the report is `.refine_report` and is saved with it.
         model: the model that made `self`; if it has a track head (VGGT-1B), its tracks are the
         correspondences (it runs again once per query view), else SIFT matches are."""
-        from .refine import refine
+        from vggt3_jax.reconstruction.ba.refine import refine
 
         if model is not None and model.config.track_head is not None and "tracker" not in kw:
-            from .tracks import model_tracker
+            from vggt3_jax.reconstruction.ba.tracks import model_tracker
 
             kw["tracker"] = model_tracker(model, self.predictions["images"])
         out, report = refine(self, **kw)
@@ -69,7 +69,7 @@ class Reconstruction:
 
     def with_intrinsics(self, K_orig) -> Reconstruction:
         """Known intrinsics ([3, 3] or [S, 3, 3], original image size) in place of the predicted ones."""
-        from .refine import with_intrinsics
+        from vggt3_jax.reconstruction.ba.refine import with_intrinsics
 
         return with_intrinsics(self, K_orig)
 
@@ -201,7 +201,7 @@ class Reconstruction:
             return self._write(tmp, out_dir, conf_percentile, source, max_points)
 
     def _write(self, tmp, out_dir, conf_percentile, source, max_points) -> dict:
-        from .sink import write_frames
+        from vggt3_jax.io.sink import write_frames
 
         p = self.predictions
         if self.folder is None:
@@ -235,7 +235,7 @@ class Reconstruction:
         already there, arrays changed since (known intrinsics, BA) written anew."""
         import shutil
 
-        from .sink import write_frames
+        from vggt3_jax.io.sink import write_frames
 
         os.makedirs(folder, exist_ok=True)
         own = os.path.abspath(out_dir) == os.path.dirname(self.folder)
@@ -280,7 +280,7 @@ def reconstruct(model, images, *, mode: str = "crop", ttt_steps=INFER_TTT_STEPS,
     the fitted localization Scene (`rec.scene`), streamed or not.
 
     output_dir (out of core): the images and every per-view output go to `output_dir/predictions/`
-    as they are produced (layout: `vggt3_jax.sink`) and the returned Reconstruction reads them from
+    as they are produced (layout: `vggt3_jax.io.sink`) and the returned Reconstruction reads them from
     there a view at a time; with stream_chunk, host memory no longer grows with the number of views.
     `rec.save(output_dir)` then adds the other exports to the same folder. A non-empty output_dir is
     refused unless overwrite; the folder appears only once the run is complete.
@@ -289,7 +289,7 @@ def reconstruct(model, images, *, mode: str = "crop", ttt_steps=INFER_TTT_STEPS,
 
     size = size or model.config.dino.img_size
     if output_dir is not None:
-        from .sink import reconstruct_to_disk
+        from vggt3_jax.io.sink import reconstruct_to_disk
 
         return reconstruct_to_disk(model, images, output_dir, overwrite=overwrite, mode=mode, ttt_steps=ttt_steps,
                                    mesh=mesh, stream_chunk=stream_chunk, fps=fps, size=size, progress=progress)
@@ -316,14 +316,14 @@ def load_inputs(images, *, mode: str, fps: float, size: int, progress: bool, to:
     if _is_paths(images):
         if to is None:
             return load_images(images, mode=mode, fps=fps, target=size, progress=progress)
-        from .data.preprocess import load_images_to
+        from vggt3_jax.data.preprocess import load_images_to
 
         return load_images_to(images, to, mode=mode, fps=fps, target=size, progress=progress)
     arr = np.asarray(images, np.float32)
     arr = arr[0] if arr.ndim == 5 else arr
     if to is None:
         return arr, _as_frames(arr)
-    from .runtime import validate_images
+    from vggt3_jax.runtime import validate_images
 
     validate_images(arr, patch)  # before anything is written
     disk = store.DiskArray.create(to, arr.shape, np.float32)

@@ -14,11 +14,11 @@ import argparse
 import os
 import sys
 
-from ..cli_common import UsageError, run_command
+from vggt3_jax.cli.common import UsageError, run_command
 
 
 def scene_folders(root: str) -> list[str]:
-    from ..data.images import InputError
+    from vggt3_jax.data.images import InputError
 
     if os.path.isfile(os.path.join(root, "scene.json")):
         return [root]
@@ -54,7 +54,7 @@ def build_mesh(spec: str | None):
     """A (data, views) mesh from 'DATAxVIEWS', None for 'none'; default: all devices on data (or none if one)."""
     import jax
 
-    from .. import parallel
+    from vggt3_jax import parallel
 
     if spec is None:
         return parallel.make_mesh(views=1, data=jax.device_count()) if jax.device_count() > 1 else None
@@ -62,8 +62,8 @@ def build_mesh(spec: str | None):
 
 
 def make_batches(args, folders: list[str], config, mesh):
-    from ..parallel import mesh_multiples
-    from .data import Batches
+    from vggt3_jax.parallel import mesh_multiples
+    from vggt3_jax.train.data import Batches
 
     lo, hi = _range(args.views, "views", int)
     devices = 1 if mesh is None else mesh.size
@@ -120,7 +120,7 @@ def build_parser():
 
 
 def main(argv=None) -> int:
-    from .loop import NonFiniteLoss
+    from vggt3_jax.train.loop import NonFiniteLoss
 
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
     if args.distributed:
@@ -133,8 +133,8 @@ def main(argv=None) -> int:
 
 
 def _train(args) -> int:
-    from .loop import Trainer, init_model
-    from .step import TrainConfig
+    from vggt3_jax.train.loop import Trainer, init_model
+    from vggt3_jax.train.step import TrainConfig
 
     folders = scene_folders(args.data)
     trainable = args.trainable or ("all" if args.init == "scratch" else "ttt")
@@ -147,7 +147,7 @@ def _train(args) -> int:
         print(f"{folder}: no depth maps: it trains the camera loss only (co-visibility from its cameras)")
     held_out = None
     if args.eval_data:
-        from .monitor import HeldOut
+        from vggt3_jax.train.monitor import HeldOut
 
         held_out = HeldOut(scene_folders(args.eval_data), args.eval_views)
     if args.tensorboard:

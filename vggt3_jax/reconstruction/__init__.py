@@ -1,0 +1,5 @@
+"""Reconstructions: `reconstruct(model, images)`, the Reconstruction it returns, intrinsics, bundle adjustment."""
+
+from vggt3_jax.reconstruction.core import Reconstruction, check_finite, load_inputs, reconstruct
+
+__all__ = ["Reconstruction", "check_finite", "load_inputs", "reconstruct"]

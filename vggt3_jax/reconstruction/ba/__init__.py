@@ -1,0 +1,1 @@
+"""Bundle adjustment: correspondences (SIFT matches or the track head's tracks) and pycolmap refinement."""
