@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from util import assemble_weights
 
-from vggt3_jax.cli.infer import infer as cli
+from vggt3_jax.cli import infer as cli
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

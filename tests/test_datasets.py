@@ -142,7 +142,7 @@ def test_co3d_cameras_project_as_pytorch3d_does(scene, tmp_path, fmt):
 
 
 def test_convert_command_line(scene, tmp_path, capsys):
-    from vggt3_jax.cli.infer import evaluate as cli
+    from vggt3_jax.cli import evaluate as cli
     from vggt3_jax.data.scenes import load_scene
 
     cat, seq, _ = _co3d_sample(tmp_path, scene, "ndc_isotropic")

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from util import assemble_weights
 
-from vggt3_jax.cli.infer import evaluate as cli
+from vggt3_jax.cli import evaluate as cli
 
 
 @pytest.fixture(scope="module")

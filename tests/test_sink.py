@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import vggt3_jax
-from vggt3_jax.cli.infer import infer as cli
+from vggt3_jax.cli import infer as cli
 from vggt3_jax.data.preprocess import load_images, load_images_to
 from vggt3_jax.io.store import DiskArray, PaddedViews, Spill
 from vggt3_jax.reconstruction import Reconstruction

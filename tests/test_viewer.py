@@ -87,7 +87,7 @@ def test_viewer_serves_the_page_the_scene_and_its_controls(folder, capsys):
 
 
 def test_view_command_refuses_a_folder_without_predictions(tmp_path, capsys):
-    from vggt3_jax.cli.infer import infer as cli
+    from vggt3_jax.cli import infer as cli
 
     assert cli.main(["view", str(tmp_path)]) == 2
     assert "no predictions/" in capsys.readouterr().err
