@@ -5,7 +5,10 @@
         --views 2:24 --images-per-device 48 --dtype bfloat16 --mesh 8x1
 
 A workdir with checkpoints resumes where it stopped (parameters, optimizer state, step and the input
-pipeline's iterator). Metrics go to WORKDIR/metrics.jsonl.
+pipeline's iterator). Metrics go to WORKDIR/metrics.jsonl. The resolved configuration (settings, model,
+TrainConfig, scenes) goes to WORKDIR/run_config.json (`vggt3_jax.train.run_config`): a resume must match
+it (only --steps may grow) unless --override-config, and `--run-config FILE --workdir NEW` starts a run
+from it.
 """
 
 from __future__ import annotations
@@ -74,12 +77,33 @@ def make_batches(args, folders: list[str], config, mesh):
                    patch=config.patch_size, multiples=mesh_multiples(mesh))
 
 
+# The settings that change what is trained, as WORKDIR/run_config.json records them; the rest (workdir,
+# checkpoint and log cadence, data worker counts, evaluation, export) change only how it is run or watched.
+RECORDED = ("config", "data", "init", "mixer", "views", "batch", "images_per_device", "long_side", "aspect",
+            "dtype", "mesh", "lr", "warmup", "trainable", "remat", "seed", "steps")
+
+
 def build_parser():
-    p = argparse.ArgumentParser(prog="train.py", description="fine-tune VGG-T³ (or train it from scratch)")
+    flags = ", ".join("--" + k.replace("_", "-") for k in RECORDED)
+    p = argparse.ArgumentParser(prog="train.py", description="fine-tune VGG-T³ (or train it from scratch)",
+                                epilog=f"WORKDIR/run_config.json records the run's resolved settings ({flags}), "
+                                       "model config, TrainConfig and scenes. A resume (checkpoints in WORKDIR) must "
+                                       "match it: only --steps may grow (recorded); any other change is refused "
+                                       "(exit 2) unless --override-config. Checkpoint and log cadence, data worker "
+                                       "counts, evaluation and export are not part of it.")
     p.add_argument("--config", default="tiny", help="preset name or JSON (the VGGT architecture to linearise)")
-    p.add_argument("--data", required=True, help="a scene folder or a folder of scene folders")
+    p.add_argument("--data", help="a scene folder or a folder of scene folders (needed unless --run-config)")
     p.add_argument("--workdir", required=True)
-    p.add_argument("--steps", type=int, required=True)
+    p.add_argument("--steps", type=int, help="steps in the schedule (needed unless --run-config); a resume may "
+                                             "raise it to extend training, the cosine then ending at the new count")
+    p.add_argument("--run-config", metavar="FILE",
+                   help="start from a saved WORKDIR/run_config.json: its (resolved) settings stand in for the "
+                        "defaults, flags given here override them (e.g. --run-config runs/a/run_config.json "
+                        "--workdir runs/b --seed 1)")
+    p.add_argument("--override-config", action="store_true",
+                   help="resume although this command's settings differ from WORKDIR/run_config.json (which "
+                        "then records them); without it a resume with other settings than the run's is refused, "
+                        "only a larger --steps is accepted (and recorded)")
     p.add_argument("--init", default="scratch", help="scratch | vggt:PATH (linearise) | vggt3:PATH (continue)")
     p.add_argument("--mixer", choices=["ttt", "softmax", "softmax_entropy"], default="ttt",
                    help="global mixer when training from scratch (softmax: the VGGT baseline)")
@@ -119,45 +143,106 @@ def build_parser():
     return p
 
 
+def with_run_config(args, argv: list[str]):
+    """args with a --run-config file's settings in place of the defaults (flags given in argv win)."""
+    from vggt3_jax.train import run_config
+
+    if args.run_config:
+        saved = run_config.settings_of(run_config.load(args.run_config), RECORDED)
+        args = build_parser().parse_args(argv, argparse.Namespace(**saved))  # only absent names get defaults
+    missing = [f"--{k}" for k in ("data", "steps") if getattr(args, k) is None]
+    if missing:
+        raise UsageError(f"{' and '.join(missing)} needed (or --run-config FILE, a saved run_config.json)")
+    return args
+
+
+def _local(path: str) -> str:
+    """An existing file or folder as an absolute path (the same run from another folder); a name as given."""
+    return os.path.abspath(path) if path and os.path.exists(path) else path
+
+
+def resolve(args, model_config, mesh):
+    """args with what they leave to defaults made explicit: the values trained with, and recorded."""
+    kind, sep, path = args.init.partition(":")
+    return argparse.Namespace(**{
+        **vars(args), "config": _local(args.config), "data": os.path.abspath(args.data),
+        "init": f"{kind}:{_local(path)}" if sep else args.init,
+        "long_side": model_config.dino.img_size if args.long_side is None else args.long_side,
+        "mesh": "none" if mesh is None else f"{mesh.shape['data']}x{mesh.shape['views']}",
+        "trainable": args.trainable or ("all" if args.init == "scratch" else "ttt"),
+        "remat": None if args.remat in (None, "none", "") else args.remat})
+
+
+def settings(args) -> dict:
+    return {k: getattr(args, k) for k in RECORDED}
+
+
+def train_config(args):
+    from vggt3_jax.train.step import TrainConfig
+
+    return TrainConfig(steps=args.steps, lr=args.lr, warmup=args.warmup, trainable=args.trainable, remat=args.remat)
+
+
 def main(argv=None) -> int:
     from vggt3_jax.train.loop import NonFiniteLoss
 
-    args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser().parse_args(argv)
     if args.distributed:
         import jax
 
         jax.distributed.initialize()
     kept = os.path.join(args.workdir, "checkpoints")
-    return run_command(_train, args, extra_errors=(NonFiniteLoss,),
+    return run_command(lambda a: _train(with_run_config(a, argv)), args, extra_errors=(NonFiniteLoss,),
                        interrupted=f"the checkpoints saved in {kept} are kept; the same command resumes from the last")
 
 
-def _train(args) -> int:
-    from vggt3_jax.train.loop import Trainer, init_model
-    from vggt3_jax.train.step import TrainConfig
-
-    folders = scene_folders(args.data)
-    trainable = args.trainable or ("all" if args.init == "scratch" else "ttt")
-    cfg = TrainConfig(steps=args.steps, lr=args.lr, warmup=args.warmup, trainable=trainable,
-                      remat=None if args.remat in ("none", "") else args.remat)
-    model = init_model(args.init, args.config, args.seed, args.mixer).astype(args.dtype)
-    mesh = build_mesh(args.mesh)
-    data = make_batches(args, folders, model.config, mesh)
-    for folder in data.camera_only:
-        print(f"{folder}: no depth maps: it trains the camera loss only (co-visibility from its cameras)")
-    held_out = None
-    if args.eval_data:
-        from vggt3_jax.train.monitor import HeldOut
-
-        held_out = HeldOut(scene_folders(args.eval_data), args.eval_views)
+def _held_out(args):
     if args.tensorboard:
         try:
             import tensorboardX  # noqa: F401  (said before any step, not after the first)
         except ImportError:
             raise UsageError("--tensorboard needs tensorboardX: pip install 'vggt3-jax[tensorboard]'") from None
-    trainer = Trainer(model, data, args.workdir, cfg, save_every=args.save_every, keep=args.keep, mesh=mesh,
-                      evaluate=held_out, eval_every=args.eval_every, tensorboard=args.tensorboard,
+    if not args.eval_data:
+        return None
+    from vggt3_jax.train.monitor import HeldOut
+
+    return HeldOut(scene_folders(args.eval_data), args.eval_views)
+
+
+def _record(args, trainer, model_config, folders: list[str]):
+    """Check this run's configuration against the workdir's when resuming, and record it."""
+    import jax
+
+    from vggt3_jax.train import run_config
+
+    rec = run_config.record(settings(args), model_config.to_dict(), trainer.cfg,
+                            [os.path.relpath(f, args.data) for f in folders])
+    resuming = trainer.ckpt.latest_step() is not None
+    accepted = run_config.keep(args.workdir, rec, resuming, args.override_config, lead=jax.process_index() == 0)
+    if accepted:
+        print(f"{os.path.join(args.workdir, run_config.FILE)}: recorded {run_config.describe(accepted)}")
+
+
+def _train(args) -> int:
+    from vggt3_jax.train.loop import Trainer, init_model
+
+    folders = scene_folders(args.data)
+    mesh = build_mesh(args.mesh)
+    model = init_model(args.init, args.config, args.seed, args.mixer).astype(args.dtype)
+    args = resolve(args, model.config, mesh)
+    data = make_batches(args, folders, model.config, mesh)
+    for folder in data.camera_only:
+        print(f"{folder}: no depth maps: it trains the camera loss only (co-visibility from its cameras)")
+    held_out = _held_out(args)
+    trainer = Trainer(model, data, args.workdir, train_config(args), save_every=args.save_every, keep=args.keep,
+                      mesh=mesh, evaluate=held_out, eval_every=args.eval_every, tensorboard=args.tensorboard,
                       workers=args.data_workers, threads=args.data_threads)
+    try:
+        _record(args, trainer, model.config, folders)
+    except BaseException:
+        trainer.close()
+        raise
     if trainer.restore():
         print(f"resuming from step {trainer.step}")
     history = trainer.run(args.steps)
