@@ -24,7 +24,7 @@ import numpy as np  # noqa: E402
 
 import vggt3_jax  # noqa: E402
 from vggt3_jax import runtime  # noqa: E402
-from vggt3_jax.checkpoints.linearization import ttt_config  # noqa: E402
+from vggt3_jax.config import ttt_config  # noqa: E402
 from vggt3_jax.runtime.streaming import compiled_bytes  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))

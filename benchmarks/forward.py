@@ -21,8 +21,7 @@ import numpy as np
 
 import vggt3_jax
 from vggt3_jax import runtime
-from vggt3_jax.checkpoints.linearization import ttt_config
-from vggt3_jax.config import MixerConfig
+from vggt3_jax.config import MixerConfig, ttt_config
 
 
 def _time(fn, *args, repeat: int):

@@ -48,7 +48,7 @@ def _models(base):
 
 
 def _ttt_cfg(base):
-    from vggt3_jax.checkpoints.linearization import ttt_config
+    from vggt3_jax.config import ttt_config
 
     return ttt_config(base)
 

@@ -234,6 +234,9 @@ def test_ctrl_c_at_any_phase_is_one_line_exit_130_and_no_output(tmp_path):
         p.send_signal(signal.SIGINT)
         _, err = p.communicate(timeout=300)
         lines = [ln for ln in err.replace("\r", "\n").splitlines() if ln.strip() and "%|" not in ln]
+        if p.returncode == 0:  # it finished between poll and signal: complete outputs, then a quiet exit
+            assert (out / "predictions.npz").is_file() and lines == [], lines
+            continue
         assert p.returncode == 130 and lines == ["interrupted: nothing was written"], (delay, p.returncode, lines)
         assert not out.exists() and not [f for f in os.listdir(tmp_path) if f.startswith(f".out{delay}")]
         interrupted += 1

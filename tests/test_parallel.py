@@ -83,17 +83,18 @@ def test_auto_chunk_fits_the_memory_budget(model):
     """stream_chunk="auto": in memory when all fits, else a minibatch whose compiled footprint is under the
     budget (and so is every step the streamed run measured), same outputs; below one view, MemoryError."""
     from vggt3_jax import runtime
+    from vggt3_jax.config.options import ExecOptions
     from vggt3_jax.runtime.budget import footprint
 
     images = _images(13, b=2)
-    fp = {v: footprint(model, "predict", images, v, ttt_steps=2) for v in (1, 3, 13)}
+    fp = {v: footprint(model, "predict", images, v, ExecOptions(ttt_steps=2)) for v in (1, 3, 13)}
     stats = {}
     runtime.run(model, "predict", images, ttt_steps=2, stream_chunk="auto", memory_budget=fp[13], stats=stats)
     assert stats["stream_chunk"] is None and "peak_device_bytes" not in stats
     preds, _ = runtime.run(model, "predict", images, ttt_steps=2, stream_chunk="auto", memory_budget=fp[3],
                            stats=stats)
     chunk = stats["stream_chunk"]
-    assert 1 <= chunk < 13 and footprint(model, "predict", images, chunk, ttt_steps=2) <= fp[3], stats
+    assert 1 <= chunk < 13 and footprint(model, "predict", images, chunk, ExecOptions(ttt_steps=2)) <= fp[3], stats
     assert stats["peak_device_bytes"] <= fp[3], (stats, fp)
     _assert_same(preds, _reference(model, 13, 2))
     with pytest.raises(MemoryError, match="one view per device"):
@@ -155,8 +156,8 @@ def test_streaming_host_offload_kinds_agree(model, mesh_shape):
         _assert_same(outs[kind], _reference(model, 13, 2))
     for k in KEYS:
         np.testing.assert_array_equal(np.asarray(outs["auto"][k]), np.asarray(outs["numpy"][k]))
-    assert offload_kind(mesh, sink=object()) == "numpy"
-    with pytest.raises(ValueError, match="an output sink spills the tokens to disk"):
-        offload_kind(mesh, sink=object(), requested="pinned_host")
+    assert offload_kind(mesh, scratch="/tmp/spill") == "numpy"
+    with pytest.raises(ValueError, match="spills the tokens to a scratch folder"):
+        offload_kind(mesh, scratch="/tmp/spill", requested="pinned_host")
     with pytest.raises(ValueError, match="host_offload must be"):
         offload_kind(mesh, requested="gpu")

@@ -13,7 +13,7 @@ from util import assemble_weights
 
 import vggt3_jax
 from vggt3_jax import parallel, runtime
-from vggt3_jax.config.options import INFER_TTT_STEPS, TRAIN_TTT_STEPS, RunOptions
+from vggt3_jax.config.options import INFER_TTT_STEPS, TRAIN_TTT_STEPS, ExecOptions, RunOptions
 from vggt3_jax.train.step import TrainConfig
 
 N, H, W = 8, 28, 42
@@ -27,10 +27,6 @@ def model(tmp_path_factory):
 
 def _images(b=1, n=N, seed=0):
     return np.random.default_rng(seed).uniform(size=(b, n, 3, H, W)).astype(np.float32)
-
-
-def test_loaded_weights_are_device_arrays(model):
-    assert all(isinstance(a, jax.Array) for a in jax.tree.leaves(model.state))
 
 
 @pytest.mark.parametrize("how", ["plain", "mesh", "stream", "map_query"])
@@ -93,20 +89,47 @@ def test_every_sharding_rule_is_used(model, monkeypatch):
 
     monkeypatch.setattr(parallel.Layout, "spec", recording)
     mesh = parallel.make_mesh(views=4, data=2)
-    prep = runtime.prepare(model, "map", _images(b=2), mesh=mesh)
+    prep = runtime.prepare(model, "map", runtime.validate_images(_images(b=2), 14), ExecOptions(mesh=mesh))
     with jax.set_mesh(mesh):
         jax.eval_shape(lambda st, inp: runtime.forward(nnx.merge(model.graphdef, st), "map", inp, prep.opts),
                        model.placed_state(mesh), runtime.place(prep.inputs, mesh))
     assert {name for name, _ in parallel.RULES} <= used, set(dict(parallel.RULES)) - used
 
 
-def test_one_default_each():
-    assert RunOptions().ttt_steps == INFER_TTT_STEPS == 2
+def test_defaults_are_the_official_steps(model):
+    """Unset, inference fits 2 inner steps (the official setting) and training 1."""
+    assert model.map(_images()).ttt_steps == INFER_TTT_STEPS == 2
+    assert ExecOptions().ttt_steps == RunOptions().ttt_steps == INFER_TTT_STEPS
     assert TrainConfig().ttt_steps == TRAIN_TTT_STEPS == 1
-    import inspect
 
-    for fn in (vggt3_jax.Model.__call__, vggt3_jax.Model.map, vggt3_jax.reconstruct, runtime.prepare):
-        assert inspect.signature(fn).parameters["ttt_steps"].default == INFER_TTT_STEPS, fn
+
+BAD_OPTIONS = [(dict(ttt_steps=-1), "ttt_steps must be"), (dict(ttt_steps=True), "ttt_steps must be"),
+               (dict(stream_chunk=0), "stream_chunk must be"), (dict(stream_chunk="4"), "stream_chunk must be"),
+               (dict(frames_chunk=0), "frames_chunk must be"), (dict(host_offload="gpu"), "host_offload must be"),
+               (dict(memory_budget=-5), "memory_budget must be"), (dict(mesh="2x4"), "mesh must be"),
+               (dict(chunk=4), "unknown execution options")]
+
+
+@pytest.mark.parametrize("bad,message", BAD_OPTIONS, ids=[next(iter(b)) + "=" + repr(next(iter(b.values())))
+                                                          for b, _ in BAD_OPTIONS])
+def test_a_bad_option_fails_at_every_entry_before_anything_runs(model, bad, message, monkeypatch):
+    """One rule per option, the same message whichever entry point takes it; nothing is compiled."""
+    monkeypatch.setattr(runtime.core, "_apply", None)  # any attempt to run would fail differently
+    images = _images()
+    entries = [lambda: model(images, **bad), lambda: model.map(images, **bad),
+               lambda: vggt3_jax.reconstruct(model, images[0], **bad), lambda: runtime.run(model, "map", images, **bad),
+               lambda: runtime.lower(model, "predict", images, **bad)]
+    for call in entries:
+        with pytest.raises((ValueError, TypeError), match=message):
+            call()
+
+
+def test_streaming_a_softmax_model_is_refused_for_auto_and_numbers_alike(tmp_path):
+    softmax = vggt3_jax.load_model(assemble_weights("vggt_tiny", str(tmp_path / "w.safetensors")), config="tiny",
+                                   progress=False)
+    for chunk in ("auto", 4):
+        with pytest.raises(ValueError, match="stream_chunk needs a TTT model"):
+            softmax(_images(), stream_chunk=chunk)
 
 
 def test_batch_must_split_over_the_data_axis_in_every_mode(model):

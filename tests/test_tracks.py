@@ -107,7 +107,7 @@ def test_models_without_a_track_head_say_so(vggt_tiny_model):
 
 
 def test_linearized_models_have_no_track_head():
-    from vggt3_jax.checkpoints.linearization import ttt_config
+    from vggt3_jax.config import ttt_config
 
     assert ttt_config(vggt3_jax.preset("vggt_1b")).track_head is None
     assert vggt3_jax.preset("vggt3_1b").track_head is None and vggt3_jax.preset("vggt_1b").track_head is not None

@@ -20,6 +20,7 @@ _EXPORTS = {
     "pose_encoding_to_extri_intri": ".ops.geometry", "unproject_depth_map_to_point_map": ".ops.geometry",
     "with_geometry": ".ops.geometry",
     "INFER_TTT_STEPS": ".config.options", "TRAIN_TTT_STEPS": ".config.options", "RunOptions": ".config.options",
+    "ExecOptions": ".config.options",
     "gather": ".parallel", "make_mesh": ".parallel",
     "Reconstruction": ".reconstruction", "reconstruct": ".reconstruction",
 }

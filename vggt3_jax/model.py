@@ -13,9 +13,10 @@ from flax import nnx
 from vggt3_jax import parallel, runtime
 from vggt3_jax.checkpoints import saved
 from vggt3_jax.config import DTYPES, ModelConfig, resolve_config
-from vggt3_jax.config.options import FRAMES_CHUNK, INFER_TTT_STEPS
+from vggt3_jax.config.options import ExecOptions
 from vggt3_jax.nn.layers import KeyStream
 from vggt3_jax.nn.vggt import VGGT
+from vggt3_jax.runtime.localization import Scene
 
 
 def check_dtype(dtype: str):
@@ -70,44 +71,42 @@ class Model:
         state = jax.tree.map(lambda a: a.astype(pdt) if jnp.issubdtype(a.dtype, jnp.floating) else a, self.state)
         return Model(nnx.merge(graphdef, state))
 
-    def __call__(self, images, *, ttt_steps: int | str = INFER_TTT_STEPS, frames_chunk: int = FRAMES_CHUNK,
-                 view_mask=None, mesh=None, stream_chunk: int | str | None = None, query_points=None) -> dict:
+    def __call__(self, images, options: ExecOptions | None = None, *, view_mask=None, query_points=None,
+                 **exec_kw) -> dict:
         """images [S,3,H,W] or [B,S,3,H,W], float in [0, 1], H and W multiples of the patch size.
 
+        options / exec_kw: how to run (`vggt3_jax.ExecOptions`; keywords override its fields):
         ttt_steps (TTT mixers only): inner steps, 1 | 2 (the official inference setting) | "auto"
-        (2 + S//1000). frames_chunk: views per DPT-head chunk (memory only). view_mask [B,S] (1 real,
-        0 padding; view 0 must be real): padded views influence no real view; drop their outputs.
-        mesh: a (data, views) mesh (`vggt3_jax.make_mesh`): views are sharded over devices, padded with
-        masked views to a multiple of the views axis; outputs are sharded jax Arrays (see `gather`).
-        stream_chunk: stream the views through the device(s) in minibatches of this many views per
-        device (TTT models): device memory is set by the minibatch, not by S; outputs are numpy.
-        "auto" picks the largest minibatch that fits the device's free memory (in memory if all fits).
-        query_points [N,2] or [B,N,2] (models with a track head): pixel (x, y) points in view 0 to track
-        through every view.
+        (2 + S//1000). frames_chunk: views per DPT-head chunk (memory only). mesh: a (data, views) mesh
+        (`vggt3_jax.make_mesh`): views are sharded over devices, padded with masked views to a multiple
+        of the views axis; outputs are sharded jax Arrays (see `gather`). stream_chunk: stream the
+        views through the device(s) in minibatches of this many views per device (TTT models): device
+        memory is set by the minibatch, not by S; outputs are numpy. "auto" picks the largest minibatch
+        that fits the device's free memory (in memory if all fits). host_offload, memory_budget: see
+        ExecOptions.
+        view_mask [B,S] (1 real, 0 padding; view 0 must be real): padded views influence no real view;
+        drop their outputs. query_points [N,2] or [B,N,2] (models with a track head): pixel (x, y)
+        points in view 0 to track through every view.
         Returns the official keys: pose_enc [B,S,9], pose_enc_list (4 × [B,S,9]), depth [B,S,H,W,1],
         depth_conf [B,S,H,W], world_points [B,S,H,W,3], world_points_conf [B,S,H,W], images; with
         query_points also track [B,S,N,2] (pixels), track_list (each iteration), vis and conf [B,S,N].
         """
-        preds, _ = runtime.run(self, "predict", images, ttt_steps=ttt_steps, frames_chunk=frames_chunk,
-                               view_mask=view_mask, mesh=mesh, stream_chunk=stream_chunk, query_points=query_points)
+        preds, _ = runtime.run(self, "predict", images, options, view_mask=view_mask, query_points=query_points,
+                               **exec_kw)
         return preds
 
-    def map(self, images, *, ttt_steps: int | str = INFER_TTT_STEPS, frames_chunk: int = FRAMES_CHUNK, mesh=None,
-            stream_chunk: int | str | None = None, return_predictions: bool = False):
+    def map(self, images, options: ExecOptions | None = None, *, return_predictions: bool = False, **exec_kw):
         """Fit the fast weights of every TTT layer on `images`: a Scene that `query` localizes against
-        (with return_predictions, also the mapping views' predictions: (scene, preds))."""
-        from vggt3_jax.runtime.localization import Scene
-
-        preds, extras = runtime.run(self, "map", images, ttt_steps=ttt_steps, frames_chunk=frames_chunk, mesh=mesh,
-                                    stream_chunk=stream_chunk)
+        (with return_predictions, also the mapping views' predictions: (scene, preds)). Options as
+        for a call."""
+        preds, extras = runtime.run(self, "map", images, options, **exec_kw)
         scene = Scene.from_run(self, preds, extras)
         return (scene, preds) if return_predictions else scene
 
-    def query(self, scene, images, *, frames_chunk: int = FRAMES_CHUNK, mesh=None,
-              stream_chunk: int | str | None = None) -> dict:
-        """Poses (in the scene's frame), depth and points of new images with the scene's frozen fast weights."""
-        preds, _ = runtime.run(self, "query", images, frames_chunk=frames_chunk, mesh=mesh,
-                               stream_chunk=stream_chunk, scene=scene)
+    def query(self, scene, images, options: ExecOptions | None = None, **exec_kw) -> dict:
+        """Poses (in the scene's frame), depth and points of new images with the scene's frozen fast
+        weights (nothing is fitted: options.ttt_steps plays no part)."""
+        preds, _ = runtime.run(self, "query", images, options, scene=scene, **exec_kw)
         return preds
 
     def save(self, path: str, overwrite: bool = False) -> str:

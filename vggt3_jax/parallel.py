@@ -94,8 +94,6 @@ def pad_views(images, view_mask, total: int):
     mask = np.ones((b, s), np.float32) if view_mask is None else np.asarray(jax.device_get(view_mask), np.float32)
     if total == s:
         return images, mask
-    if hasattr(images, "disk"):  # on-disk images (store.PaddedViews): padding is read as zeros
-        return type(images)(images.disk, total), np.concatenate([mask, np.zeros((b, total - s), np.float32)], 1)
     if isinstance(images, jax.ShapeDtypeStruct):  # shapes only (budget.footprint lowers without data)
         images = jax.ShapeDtypeStruct((b, total, *images.shape[2:]), images.dtype)
         return images, np.concatenate([mask, np.zeros((b, total - s), np.float32)], axis=1)
@@ -105,6 +103,12 @@ def pad_views(images, view_mask, total: int):
     else:
         images = np.concatenate([images, pad], axis=1)
     return images, np.concatenate([mask, np.zeros((b, total - s), np.float32)], axis=1)
+
+
+def pad_mask(view_mask, total: int) -> np.ndarray:
+    """A [b, s] view mask (host or device) with masked views appended up to `total`, on the host."""
+    m = np.asarray(jax.device_get(view_mask), np.float32)
+    return np.concatenate([m, np.zeros((m.shape[0], total - m.shape[1]), np.float32)], axis=1)
 
 
 def drop_padding(preds: dict, s: int) -> dict:

@@ -9,28 +9,18 @@ ShortConv train (official `^aggregator.global_blocks.\\d+.attn`).
 
 from __future__ import annotations
 
-import dataclasses
 import re
 
 import jax
 from flax import nnx
 
-from vggt3_jax.config import MixerConfig, ModelConfig
+from vggt3_jax.checkpoints.load import load_model
+from vggt3_jax.config import ttt_config
 from vggt3_jax.model import Model
 from vggt3_jax.nn.layers import KeyStream
 from vggt3_jax.nn.vggt import VGGT
 
 TRAINABLE = re.compile(r"^aggregator/global_blocks/\d+/attn/(qkv|proj|lr_fc|short_conv_qkv)/")
-
-
-def ttt_config(vggt: ModelConfig, mixer: MixerConfig | None = None) -> ModelConfig:
-    """The VGG-T³ counterpart of a VGGT config (same sizes, TTT global mixer, no track head: the official
-    VGG-T³ is built with use_track_head=False)."""
-    dpt = {k: dataclasses.replace(getattr(vggt, k), pos_embed_float32=False)
-           for k in ("depth_head", "point_head") if getattr(vggt, k) is not None}
-    name = vggt.name.replace("vggt_", "vggt3_") if vggt.name.startswith("vggt_") else f"{vggt.name}_ttt"
-    return vggt.replace(name=name, dino=dataclasses.replace(vggt.dino, has_mask_token=False),
-                        mixer=mixer or MixerConfig(kind="ttt"), track_head=None, **dpt)
 
 
 def _path(p) -> str:
@@ -39,10 +29,8 @@ def _path(p) -> str:
 
 def linearize(source, config=None, *, seed: int = 0, dtype: str = "float32") -> Model:
     """A VGG-T³ Model initialised from a VGGT Model or checkpoint path (`load_model` formats)."""
-    from vggt3_jax.checkpoints.load import load_model
-
     vggt = source if isinstance(source, Model) else load_model(source, config, dtype=dtype, progress=False)
-    if vggt.config.mixer.kind == "ttt":
+    if vggt.config.is_ttt:
         raise ValueError("linearize expects a VGGT (softmax) model; this one is already VGG-T³")
     cfg = ttt_config(vggt.config).replace(dtype=dtype)
     graphdef, state = nnx.split(VGGT(cfg, KeyStream(seed)))

@@ -20,6 +20,8 @@ from vggt3_jax.checkpoints import saved
 from vggt3_jax.checkpoints.convert import CheckpointMismatchError, check, convert, mapping
 from vggt3_jax.checkpoints.readers import hub_config, read_state_dict
 from vggt3_jax.config import ModelConfig, preset, resolve_config
+from vggt3_jax.config.official import from_hub_config
+from vggt3_jax.config.schema import ttt_config
 from vggt3_jax.model import Model, check_dtype, param_dtype
 from vggt3_jax.nn.vggt import VGGT
 
@@ -53,11 +55,9 @@ def matches(cfg: ModelConfig, shapes: dict) -> bool:
 
 def _variant_for_keys(cfg: ModelConfig, shapes: dict) -> ModelConfig:
     """cfg with the heads and global mixer the checkpoint's keys say it has."""
-    from vggt3_jax.checkpoints.linearization import ttt_config
-
     heads = ("camera_head", "depth_head", "point_head", "track_head")
     has = {h: any(k.startswith(h + ".") for k in shapes) for h in heads}
-    if any(k.endswith("global_blocks.0.attn.w0") for k in shapes) and cfg.mixer.kind != "ttt":
+    if any(k.endswith("global_blocks.0.attn.w0") for k in shapes) and not cfg.is_ttt:
         cfg = ttt_config(cfg)
     return cfg.replace(**{h: None for h, present in has.items() if not present})
 
@@ -82,8 +82,6 @@ def _config_for(path: str, config: Any, state_dict) -> ModelConfig:
     hub = hub_config(path) if os.path.isdir(path) else None
     if hub is None:
         return detect_config(state_dict)
-    from vggt3_jax.config.official import from_hub_config
-
     cfg, why = from_hub_config(hub)
     shapes = dict(state_dict.shapes)
     if cfg is not None and matches(cfg, shapes):

@@ -8,6 +8,7 @@ are staged (vggt3_jax.io.atomic), so neither leaves partial files. VGGT3_DEBUG=1
 from __future__ import annotations
 
 import os
+import signal
 import sys
 import warnings
 
@@ -18,16 +19,18 @@ class UsageError(ValueError):
     """A command-line argument that cannot work (reported in one line)."""
 
 
-def add_run_args(p, *, checkpoint_help: str, checkpoint_required: bool = False):
-    """The model and execution options every command that runs the network takes."""
+def add_run_args(p, *, checkpoint_help: str, checkpoint_required: bool = False, fits: bool = True):
+    """The model and execution options every command that runs the network takes (fits: the command
+    fits fast weights, so it takes --ttt-steps; localization only queries a fitted scene)."""
     from vggt3_jax.config import MIXERS
 
     p.add_argument("--checkpoint", help=checkpoint_help, required=checkpoint_required)
     p.add_argument("--config", help="preset name or JSON file (as load_model takes it)")
     p.add_argument("--mixer", choices=MIXERS, help="global mixer (softmax_entropy: VGGT with entropy-scaled "
                                                    "attention; the checkpoint must fit it)")
-    p.add_argument("--ttt-steps", default=str(INFER_TTT_STEPS), choices=TTT_STEP_CHOICES,
-                   help=f"TTT inner steps (default {INFER_TTT_STEPS}, the official inference setting)")
+    if fits:
+        p.add_argument("--ttt-steps", default=str(INFER_TTT_STEPS), choices=TTT_STEP_CHOICES,
+                       help=f"TTT inner steps (default {INFER_TTT_STEPS}, the official inference setting)")
     p.add_argument("--mesh", help="shard views over devices: V (views) or DxV (data×views), e.g. 8 or 1x8")
     p.add_argument("--stream-chunk", metavar="N|auto",
                    help="stream views through the device(s) N at a time; auto: as many as fit the free memory")
@@ -54,11 +57,29 @@ def parse_steps(text: str):
     return text if text == "auto" else int(text)
 
 
+def exec_options(args, **override):
+    """The one ExecOptions of a command, from its parsed flags (each bad value named by its flag)."""
+    from vggt3_jax.config.options import ExecOptions
+
+    kw = dict(mesh=parse_mesh(args.mesh), stream_chunk=parse_chunk(args.stream_chunk))
+    if hasattr(args, "ttt_steps"):
+        kw["ttt_steps"] = parse_steps(args.ttt_steps)
+    return ExecOptions(**(kw | override))
+
+
+def check_exec_options(opts, model) -> None:
+    """The option rules that need the model, as a flag-named line, right after the model is loaded."""
+    cfg = model.config
+    if opts.stream_chunk is not None and not cfg.is_ttt:
+        raise UsageError(f"--stream-chunk needs a VGG-T³ (TTT) model; {cfg.name!r} is a {cfg.mixer.kind!r} "
+                         "model, which attends over all views at once: drop --stream-chunk (or use --mesh)")
+
+
 def with_mixer(model, mixer: str | None, source: str):
     """The model under another softmax variant (they share every tensor); a TTT/softmax mismatch is an error."""
     if not mixer or mixer == model.config.mixer.kind:
         return model
-    kind = "vggt3" if model.config.mixer.kind == "ttt" else "vggt"
+    kind = "vggt3" if model.config.is_ttt else "vggt"
     if (mixer == "ttt") != (kind == "vggt3"):
         raise UsageError(f"--mixer {mixer} does not fit the {kind} checkpoint {source}")
     import dataclasses
@@ -78,6 +99,7 @@ def run_command(fn, args, extra_errors: tuple = (), interrupted: str = "nothing 
     """fn(args) -> exit code, with the shared one-line error reporting (`interrupted`: what Ctrl-C left)."""
     from vggt3_jax.io.atomic import INTERRUPTED, install_interrupt_handler, raise_if_interrupted
 
+    previous = signal.getsignal(signal.SIGINT)
     install_interrupt_handler()
     fmt = warnings.formatwarning
     warnings.formatwarning = lambda msg, *a, **k: f"warning: {msg}\n"  # one line, no source excerpt
@@ -102,6 +124,7 @@ def run_command(fn, args, extra_errors: tuple = (), interrupted: str = "nothing 
         raise
     finally:
         warnings.formatwarning = fmt
+        signal.signal(signal.SIGINT, previous)
 
 
 def _exit_interrupted(what: str):

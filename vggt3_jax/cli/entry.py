@@ -28,7 +28,11 @@ def run(command: str) -> int:
         main = importlib.import_module(COMMANDS[command]).main
     except KeyboardInterrupt:  # a SIGINT raised before the handler was installed
         _exit_interrupted()
-    return main()  # its run_command takes over SIGINT from here
+    code = main()  # its run_command takes over SIGINT meanwhile
+    # the command has ended (outputs complete, or nothing written): a Ctrl-C while the interpreter
+    # shuts down would only turn its exit code into a signal death
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    return code
 
 
 def infer():

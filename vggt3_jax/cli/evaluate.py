@@ -18,9 +18,8 @@ import numpy as np
 from vggt3_jax.cli.common import (
     UsageError,
     add_run_args,
-    parse_chunk,
-    parse_mesh,
-    parse_steps,
+    check_exec_options,
+    exec_options,
     run_command,
     with_mixer,
 )
@@ -61,15 +60,15 @@ def cmd_run(args) -> int:
     from vggt3_jax.io import export
 
     export.check_writable(args.output)
-    chunk = parse_chunk(args.stream_chunk)
+    opts = exec_options(args)
     model = vggt3_jax.load_model(args.checkpoint, config=args.config, progress=True)
     model = with_mixer(model, args.mixer, args.checkpoint)
+    check_exec_options(opts, model)
     results = {}
     for folder in args.scenes:
         t = time.time()
         name = os.path.basename(os.path.normpath(folder))
-        results[name] = evaluate(model, load_scene(folder), num_views=args.views, ttt_steps=parse_steps(args.ttt_steps),
-                                 mesh=parse_mesh(args.mesh), stream_chunk=chunk)
+        results[name] = evaluate(model, load_scene(folder), opts, num_views=args.views)
         print(f"{name}: " + ", ".join(f"{k}={v:.4g}" for k, v in _flat(results[name]).items()
                                      if k.split(".")[-1] in ("ate", "mAA30", "abs_rel", "chamfer"))
               + f" ({time.time() - t:.1f} s)")

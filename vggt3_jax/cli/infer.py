@@ -16,9 +16,8 @@ import time
 from vggt3_jax.cli.common import (
     UsageError,
     add_run_args,
-    parse_chunk,
-    parse_mesh,
-    parse_steps,
+    check_exec_options,
+    exec_options,
     run_command,
     with_mixer,
 )
@@ -27,9 +26,9 @@ COMMANDS = ("reconstruct", "localize", "convert", "view")
 DEMO_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "demo")  # model/ and example/
 
 
-def _add_model_args(p):
+def _add_model_args(p, fits: bool = True):
     add_run_args(p, checkpoint_help="weights file (.safetensors/.pt), Hugging Face folder or saved model "
-                                    "(default: the bundled demo model)")
+                                    "(default: the bundled demo model)", fits=fits)
     p.add_argument("--model", choices=["vggt", "vggt3", "auto"], default="auto",
                    help="the kind of model the checkpoint must be (default: whatever it is)")
     p.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32")
@@ -66,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
     q = sub.add_parser("localize", help="poses of new images in a reconstructed scene")
     q.add_argument("images", nargs="+")
     q.add_argument("--scene", required=True, help="a reconstruction folder (with scene.npz) or a scene .npz")
-    _add_model_args(q)
+    _add_model_args(q, fits=False)  # the scene's fast weights are fitted already: no --ttt-steps
     q.add_argument("--output", help="write poses.json here (default: the scene folder)")
     c = sub.add_parser("convert", help="convert an official checkpoint once into a fast-loading saved model")
     c.add_argument("checkpoint")
@@ -107,7 +106,7 @@ def load(args):
     model = vggt3_jax.load_model(ckpt, config=args.config, dtype=args.dtype, progress=True)
     if args.size is None:  # every model runs at its own image size by default (518 for the official ones)
         args.size = model.config.dino.img_size
-    kind = "vggt3" if model.config.mixer.kind == "ttt" else "vggt"
+    kind = "vggt3" if model.config.is_ttt else "vggt"
     if args.model != "auto" and args.model != kind:
         raise UsageError(f"{ckpt}: this is a {kind} checkpoint; --model {args.model} expected a {args.model} one")
     return with_mixer(model, args.mixer, ckpt)
@@ -135,22 +134,22 @@ def cmd_reconstruct(args) -> int:
         raise UsageError(f"--conf-percentile {args.conf_percentile}: expected a percentile in [0, 100]")
     export.check_writable(args.output, args.overwrite)
     _check_camera_args(args)
-    steps, mesh, _, _ = parse_steps(args.ttt_steps), parse_mesh(args.mesh), _size(args.size), _fps(args.fps)
-    chunk = parse_chunk(args.stream_chunk)
+    opts, _, _ = exec_options(args), _size(args.size), _fps(args.fps)
     files, _ = list_inputs(args.inputs)  # bad paths are reported before any model is loaded
     t0 = time.time()
     model = load(args)  # also settles --size
-    run = dict(mode=args.mode, ttt_steps=steps, mesh=mesh, stream_chunk=chunk, fps=args.fps, size=args.size,
-               progress=True)
+    check_exec_options(opts, model)
+    if args.out_of_core and opts.stream_chunk is None and model.config.is_ttt:
+        opts = opts.replace(stream_chunk="auto")
+    run = dict(mode=args.mode, fps=args.fps, size=args.size, progress=True)
     save = dict(conf_percentile=args.conf_percentile, source=args.points)
     if args.out_of_core:
-        if chunk is None and model.config.mixer.kind == "ttt":
-            run["stream_chunk"] = "auto"
         with export.replaced_dir(args.output, overwrite=True) as tmp:  # the whole folder appears at the end
-            summary = vggt3_jax.reconstruct(model, files, output_dir=tmp, overwrite=True, **run).save(tmp, **save)
+            rec = vggt3_jax.reconstruct(model, files, opts, output_dir=tmp, overwrite=True, **run)
+            summary = rec.save(tmp, **save)
         summary["out_dir"] = os.path.abspath(args.output)
     else:
-        rec = _cameras(vggt3_jax.reconstruct(model, files, **run), args, model)
+        rec = _cameras(vggt3_jax.reconstruct(model, files, opts, **run), args, model)
         summary = rec.save(args.output, overwrite=args.overwrite, **save)
     views = f"{summary['views']} view" + ("s" if summary["views"] != 1 else "")
     print(f"reconstructed {views} -> {summary['out_dir']}: {summary['points']:,} points kept "
@@ -207,9 +206,11 @@ def cmd_localize(args) -> int:
     from vggt3_jax.reconstruction import check_finite
 
     path = os.path.join(args.scene, "scene.npz") if os.path.isdir(args.scene) else args.scene
+    opts = exec_options(args)
     scene = vggt3_jax.Scene.load(path)
     model = load(args)
-    if model.config.to_dict()["aggregator"] != scene.config["aggregator"] or model.config.mixer.kind != "ttt":
+    check_exec_options(opts, model)
+    if model.config.to_dict()["aggregator"] != scene.config["aggregator"] or not model.config.is_ttt:
         raise UsageError(f"{path}: the scene was made by a different model than {args.checkpoint or 'the demo'}")
     _size(args.size), _fps(args.fps)
     images, frames = load_images(args.images, mode=args.mode, fps=args.fps, target=args.size)
@@ -217,7 +218,7 @@ def cmd_localize(args) -> int:
         raise UsageError(f"query images preprocess to {images.shape[-2]}×{images.shape[-1]} but the scene was "
                          f"mapped at {scene.image_size[0]}×{scene.image_size[1]}; use images of the same aspect "
                          "ratio and --mode")
-    preds = vggt3_jax.with_geometry(dict(model.query(scene, images)))
+    preds = vggt3_jax.with_geometry(dict(model.query(scene, images, opts)))
     check_finite({k: v for k, v in preds.items() if k != "pose_enc_list"})
     c2w = np.asarray(vggt3_jax.closed_form_inverse_se3(preds["extrinsic"]))[0]
     out_dir = args.output or os.path.dirname(os.path.abspath(path))

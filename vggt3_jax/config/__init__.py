@@ -12,8 +12,9 @@ from vggt3_jax.config.schema import (
     MixerConfig,
     ModelConfig,
     TrackHeadConfig,
+    ttt_config,
 )
 
 __all__ = ["DTYPES", "MIXERS", "AggregatorConfig", "CameraHeadConfig", "DinoConfig", "DPTHeadConfig", "MixerConfig",
            "ModelConfig", "TrackHeadConfig", "from_json_dict", "list_presets", "preset", "preset_module",
-           "resolve_config"]
+           "resolve_config", "ttt_config"]

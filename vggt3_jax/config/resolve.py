@@ -7,6 +7,7 @@ import json
 import os
 from typing import Any
 
+from vggt3_jax.config.official import from_hub_config, from_official
 from vggt3_jax.config.presets import preset
 from vggt3_jax.config.schema import ModelConfig
 
@@ -37,11 +38,9 @@ def from_json_dict(d: dict, source: str = "<dict>") -> ModelConfig:
     if "dino" in d and "mixer" in d:
         return ModelConfig.from_dict(d)
     if "aggregator" in d:
-        from vggt3_jax.config.official import from_official
 
         return from_official(d)
     if {"embed_dim", "img_size", "global_attn_class"} & set(d):  # VGGT.__init__ kwargs of a hub config.json
-        from vggt3_jax.config.official import from_hub_config
 
         cfg, why = from_hub_config(d)
         if cfg is None:

@@ -148,6 +148,11 @@ class ModelConfig:
                                  f"{self.aggregator.depth}")
 
     @property
+    def is_ttt(self) -> bool:
+        """VGG-T³: test-time-training global layers (fast weights: streaming, localization)."""
+        return self.mixer.kind == "ttt"
+
+    @property
     def patch_size(self) -> int:
         return self.dino.patch_size
 
@@ -183,3 +188,13 @@ class ModelConfig:
                 v = subs[k](**{f: tuple(x) if isinstance(x, list) else x for f, x in v.items()})
             kw[k] = v
         return cls(**kw)
+
+
+def ttt_config(vggt: ModelConfig, mixer: MixerConfig | None = None) -> ModelConfig:
+    """The VGG-T³ counterpart of a VGGT config (same sizes, TTT global mixer, no track head: the official
+    VGG-T³ is built with use_track_head=False)."""
+    dpt = {k: dataclasses.replace(getattr(vggt, k), pos_embed_float32=False)
+           for k in ("depth_head", "point_head") if getattr(vggt, k) is not None}
+    name = vggt.name.replace("vggt_", "vggt3_") if vggt.name.startswith("vggt_") else f"{vggt.name}_ttt"
+    return vggt.replace(name=name, dino=dataclasses.replace(vggt.dino, has_mask_token=False),
+                        mixer=mixer or MixerConfig(kind="ttt"), track_head=None, **dpt)

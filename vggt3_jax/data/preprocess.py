@@ -12,7 +12,8 @@ import os
 import cv2
 import numpy as np
 
-from vggt3_jax.data.images import TARGET, Frame
+from vggt3_jax.data.images import TARGET, VIDEO_EXTS, Frame, list_inputs, read_image, read_video
+from vggt3_jax.io.store import DiskArray
 
 PATCH = 14
 
@@ -118,7 +119,6 @@ def load_images_to(paths, path: str, mode: str = "crop", fps: float = 1.0, targe
     Each image is preprocessed as it is decoded and parked in a scratch file beside `path`; a second
     pass pads mixed sizes as `stack` does. Host memory holds one image at a time.
     """
-    from vggt3_jax.io.store import DiskArray
 
     decoded = _decoded(paths, fps, progress)
     scratch = path + ".parts"
@@ -148,8 +148,6 @@ def _decoded(paths, fps: float, progress: bool):
     """(RGB float image, name, source) of every input image and sampled video frame, in order (the
     inputs are listed now, before anything is written beside them)."""
     from tqdm import tqdm
-
-    from vggt3_jax.data.images import VIDEO_EXTS, list_inputs, read_image, read_video
 
     files, _ = list_inputs(paths)
 

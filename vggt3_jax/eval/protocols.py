@@ -14,7 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from vggt3_jax.config.options import INFER_TTT_STEPS
+import vggt3_jax
+from vggt3_jax.config.options import ExecOptions
 from vggt3_jax.data.scenes import SceneData
 from vggt3_jax.eval import metrics
 
@@ -73,15 +74,15 @@ def pointmap_scores(pred_pts, gt_pts, valid, key_idx, max_points: int = 20_000, 
     return out
 
 
-def evaluate(model, scene: SceneData, *, num_views: int | None = None, ttt_steps=INFER_TTT_STEPS, mesh=None,
-             stream_chunk=None, localization: bool = True) -> dict:
-    """Every protocol the scene's ground truth supports, for `model` on the first `num_views` views."""
-    import vggt3_jax
-
+def evaluate(model, scene: SceneData, options: ExecOptions | None = None, *, num_views: int | None = None,
+             localization: bool = True, **exec_kw) -> dict:
+    """Every protocol the scene's ground truth supports, for `model` on the first `num_views` views,
+    run as `options` / exec_kw say (`vggt3_jax.ExecOptions`)."""
+    opts = ExecOptions.build(options, **exec_kw)
     scene = fit_to_patches(scene if num_views is None else scene.subset(range(min(num_views, len(scene.names)))))
     images = np.moveaxis(scene.images, -1, 1)[None].astype(np.float32)
     preds = vggt3_jax.gather(vggt3_jax.with_geometry(dict(
-        model(images, ttt_steps=ttt_steps, mesh=mesh, stream_chunk=stream_chunk))))
+        model(images, opts))))
     pred_ext, depth = np.asarray(preds["extrinsic"])[0], np.asarray(preds["depth"])[0, ..., 0]
     out = {"views": len(scene.names), "poses": pose_scores(pred_ext, scene.extrinsic)}
     if scene.depth is not None:
@@ -90,22 +91,18 @@ def evaluate(model, scene: SceneData, *, num_views: int | None = None, ttt_steps
         gt_pts = unproject(scene.depth, scene.K, scene.extrinsic)
         pred_pts = np.asarray(preds["world_points_from_depth"])[0]
         out["pointmap"] = pointmap_scores(pred_pts, gt_pts, valid, keyframes(len(scene.names)))
-    if localization and model.config.mixer.kind == "ttt" and len(scene.names) >= 6:
-        out["localization"] = localization_scores(model, scene, ttt_steps, mesh=mesh, stream_chunk=stream_chunk)
+    if localization and model.config.is_ttt and len(scene.names) >= 6:
+        out["localization"] = localization_scores(model, scene, opts)
     return out
 
 
-def localization_scores(model, scene: SceneData, ttt_steps=INFER_TTT_STEPS, mesh=None, stream_chunk=None) -> dict:
-    import vggt3_jax
-
+def localization_scores(model, scene: SceneData, opts: ExecOptions | None = None) -> dict:
     n = len(scene.names)
     query_idx = np.arange(4, n, 5)
     map_idx = np.setdiff1d(np.arange(n), query_idx)
     images = np.moveaxis(scene.images, -1, 1)[None].astype(np.float32)
-    fitted, m = model.map(images[:, map_idx], ttt_steps=ttt_steps, mesh=mesh, stream_chunk=stream_chunk,
-                          return_predictions=True)
-    q = vggt3_jax.gather(vggt3_jax.with_geometry(dict(model.query(fitted, images[:, query_idx], mesh=mesh,
-                                                                   stream_chunk=stream_chunk))))
+    fitted, m = model.map(images[:, map_idx], opts, return_predictions=True)
+    q = vggt3_jax.gather(vggt3_jax.with_geometry(dict(model.query(fitted, images[:, query_idx], opts))))
     m = vggt3_jax.gather(vggt3_jax.with_geometry(dict(m)))
     pred = np.zeros((n, 3, 4))
     pred[map_idx], pred[query_idx] = np.asarray(m["extrinsic"])[0], np.asarray(q["extrinsic"])[0]

@@ -11,6 +11,7 @@ import os
 import cv2
 import numpy as np
 
+from vggt3_jax.data.images import VIDEO_EXTS, InputError, read_image
 from vggt3_jax.io.atomic import replaced_dir, staged_dir, write_json  # noqa: F401  (the exports' writers)
 
 staged_output = staged_dir  # the folder writer of every export
@@ -22,7 +23,6 @@ def check_writable(out_dir: str, overwrite: bool | None = None):
     overwrite=False (the reconstruct command): an existing non-empty folder is refused; True: it will be
     replaced whole; None: files are added to an existing folder (localize, evaluate).
     """
-    from vggt3_jax.data.images import InputError
 
     out_dir = os.path.abspath(out_dir)
     if os.path.isfile(out_dir):
@@ -139,8 +139,6 @@ def write_original_images(folder: str, frames, model_images) -> None:
     """
     import re
     import shutil
-
-    from vggt3_jax.data.images import VIDEO_EXTS, read_image
 
     os.makedirs(folder, exist_ok=True)
     videos: dict = {}

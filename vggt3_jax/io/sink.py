@@ -1,8 +1,8 @@
 """The output sink: per-view outputs written to a folder as they are produced, opened lazily.
 
-With a sink, N is bounded by disk, not host memory: a streamed run hands each minibatch's dense
-outputs to the sink the moment they leave the device, and keeps its own tokens between layers in
-the sink's scratch folder (`store.Spill`). The folder's layout (one scene, batch axis dropped):
+With a disk sink, N is bounded by disk, not host memory: a streamed run hands each minibatch's dense
+outputs to the sink the moment they leave the device (`runtime.sinks`), and keeps its own tokens
+between layers in the sink's scratch folder (`store.Spill`). The folder's layout (one scene, batch axis dropped):
 
     predictions/
       images.npy                   [S, 3, H, W] float32, the model-input images in [0, 1]
@@ -27,14 +27,17 @@ import shutil
 
 import numpy as np
 
+from vggt3_jax.data.images import Frame
+from vggt3_jax.io.atomic import write_json
 from vggt3_jax.io.store import DiskArray
 
 SMALL_KEYS = ("pose_enc", "extrinsic", "intrinsic")  # a few floats per view: read into memory
 SCRATCH = ".scratch"
 
 
-class OutputSink:
-    """Per-view outputs of one scene ([1, S, ...] blocks of views) into `folder` as `.npy` files."""
+class DiskSink:
+    """Per-view outputs of one scene ([1, n, ...] blocks of views) into `folder` as `.npy` files: I/O only
+    (what the values are, and whether they are good, is the caller's business)."""
 
     def __init__(self, folder: str, num_views: int):
         self.folder, self.num_views, self._arrays = os.path.abspath(folder), num_views, {}
@@ -46,27 +49,15 @@ class OutputSink:
         return os.path.join(self.folder, SCRATCH)
 
     def put(self, key: str, start: int, block) -> None:
-        """Views [start, start + n) of output `key` from a [1, n, ...] block; views past S (padding) are dropped."""
+        """Views [start, start + n) of output `key` from a [1, n, ...] block."""
         block = np.asarray(block)
-        if block.ndim < 2 or block.shape[0] != 1:
-            raise ValueError(f"an output sink holds one scene: expected [1, views, ...] blocks of {key!r}, got "
-                             f"{block.shape}")
-        block = block[0, :max(self.num_views - start, 0)]
-        if np.issubdtype(block.dtype, np.floating) and not np.isfinite(block).all():
-            raise ValueError(f"the model's predictions are not finite ({key}: {block.size - np.isfinite(block).sum()}"
-                             f" NaN/Inf values in views {start}..{start + len(block) - 1}); the checkpoint or the "
-                             "input is broken")
+        if block.ndim < 2 or block.shape[0] != 1 or start + block.shape[1] > self.num_views:
+            raise ValueError(f"a disk sink holds one scene of {self.num_views} views: expected [1, views, ...] "
+                             f"blocks of {key!r} within them, got {block.shape} at view {start}")
         if key not in self._arrays:
             self._arrays[key] = DiskArray.create(os.path.join(self.folder, key + ".npy"),
-                                                 (self.num_views, *block.shape[1:]), block.dtype)
-        if len(block):
-            self._arrays[key].write(start, block)
-
-    def put_all(self, preds: dict) -> None:
-        """Whole [1, S, ...] outputs of an in-memory run."""
-        for k, v in preds.items():
-            if not isinstance(v, list):
-                self.put(k, 0, v)
+                                                 (self.num_views, *block.shape[2:]), block.dtype)
+        self._arrays[key].write(start, block[0])
 
     def arrays(self) -> dict:
         return dict(self._arrays)
@@ -76,14 +67,10 @@ class OutputSink:
 
 
 def write_frames(folder: str, frames) -> None:
-    from vggt3_jax.io.atomic import write_json
-
     write_json(os.path.join(folder, "frames.json"), {"frames": [dataclasses.asdict(f) for f in frames]})
 
 
 def read_frames(folder: str) -> list:
-    from vggt3_jax.data.images import Frame
-
     with open(os.path.join(folder, "frames.json")) as f:
         return [Frame(d["name"], d["source"], tuple(d["orig_hw"]), tuple(d["offset_xy"]), tuple(d["scale_xy"]))
                 for d in json.load(f)["frames"]]
@@ -98,47 +85,3 @@ def open_predictions(folder: str) -> dict:
             path = os.path.join(folder, name)
             out[key] = np.load(path) if key in SMALL_KEYS else DiskArray(path)
     return out
-
-
-def reconstruct_to_disk(model, images, output_dir: str, *, overwrite: bool, mode: str, ttt_steps, mesh,
-                        stream_chunk, fps: float, size: int, progress: bool):
-    """`reconstruct(..., output_dir=)`: images, predictions and geometry into output_dir/predictions/."""
-    from vggt3_jax import runtime
-    from vggt3_jax.io import export
-    from vggt3_jax.reconstruction import Reconstruction, load_inputs
-    from vggt3_jax.runtime.localization import Scene
-
-    export.check_writable(output_dir, overwrite)
-    with export.replaced_dir(output_dir, overwrite=True) as tmp:
-        folder = os.path.join(tmp, "predictions")
-        os.makedirs(folder)
-        disk, frames = load_inputs(images, mode=mode, fps=fps, size=size, progress=progress,
-                                   to=os.path.join(folder, "images.npy"), patch=model.config.patch_size)
-        sink = OutputSink(folder, len(frames))
-        try:
-            ttt = model.config.mixer.kind == "ttt"
-            preds, extras = runtime.run(model, "map" if ttt else "predict", disk, ttt_steps=ttt_steps, mesh=mesh,
-                                        stream_chunk=stream_chunk, sink=sink)
-        finally:
-            sink.close()
-        scene = Scene.from_run(model, preds, extras) if ttt else None
-        _geometry(sink, np.asarray(preds["pose_enc"]), disk.shape[-2:])
-        write_frames(folder, frames)
-        if scene is not None:
-            scene.save(os.path.join(tmp, "scene.npz"))
-    pred = os.path.join(os.path.abspath(output_dir), "predictions")
-    return Reconstruction(open_predictions(pred), frames, scene, folder=pred)
-
-
-def _geometry(sink: OutputSink, pose_enc, hw) -> None:
-    """extrinsic, intrinsic and world_points_from_depth (as `with_geometry`), a block of views at a time."""
-    from vggt3_jax.ops.geometry import pose_encoding_to_extri_intri, unproject_depth_map_to_point_map
-
-    ext, K = (np.asarray(a) for a in pose_encoding_to_extri_intri(pose_enc, hw))
-    for k, v in (("pose_enc", pose_enc), ("extrinsic", ext), ("intrinsic", K)):
-        sink.put(k, 0, v)
-    depth = sink.arrays().get("depth")
-    for a, block in (depth.blocks() if depth is not None else ()):
-        e = a + len(block)
-        sink.put("world_points_from_depth", a,
-                 np.asarray(unproject_depth_map_to_point_map(block, ext[0, a:e], K[0, a:e]))[None])

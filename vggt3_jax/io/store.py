@@ -146,12 +146,15 @@ class Spill:
 
 class PaddedViews:
     """On-disk images [S, 3, H, W] seen as one batch [1, total, 3, H, W] whose views past S are zero
-    (masked padding): what `runtime.prepare` makes of a DiskArray; streaming reads it a span at a time."""
+    (masked padding): a `runtime.ViewSource`, which streaming reads a span at a time."""
 
     def __init__(self, disk: DiskArray, total: int):
         if disk.ndim != 4 or total < len(disk):
             raise ValueError(f"{disk.path}: expected images [S, 3, H, W] and total ≥ S, got {disk.shape}, {total}")
         self.disk, self.shape, self.dtype, self.ndim = disk, (1, total, *disk.row_shape), disk.dtype, 5
+
+    def padded(self, total: int) -> PaddedViews:
+        return PaddedViews(self.disk, total)
 
     def span(self, start: int, stop: int) -> np.ndarray:
         block = self.disk.read(start, stop)

@@ -48,7 +48,7 @@ class Aggregator(nnx.Module):
         self.patch_size = cfg.patch_size
         self.patch_start_idx = 1 + a.num_register_tokens
         self.kept_layers = cfg.kept_layers
-        self.is_ttt = cfg.mixer.kind == "ttt"
+        self.is_ttt = cfg.is_ttt
 
     def normalize(self, images_bs3hw):
         """[0, 1] images [b, s, 3, H, W] -> ImageNet-normalised channels-last [b, s, H, W, 3]."""
@@ -71,13 +71,6 @@ class Aggregator(nnx.Module):
         pos = patch_positions(hh // self.patch_size, ww // self.patch_size, self.patch_start_idx)
         return tokens, pos
 
-    def mix_args(self, i: int, shape, grid_hw, opts: RunOptions, view_mask=None, fast_weights=None) -> MixArgs:
-        """What global mixer i gets for tokens of `shape` [b, s, P, C] on an h×w patch grid."""
-        _, s, p, _ = shape
-        return MixArgs(token_mask=None if view_mask is None else jnp.repeat(view_mask, p, axis=1),
-                       fast_weights=None if fast_weights is None else fast_weights[i],
-                       grid=(s, *grid_hw, self.patch_start_idx), opts=opts)
-
     def __call__(self, images_bs3hw, opts: RunOptions, view_mask=None, fast_weights=None, first_view: bool = True):
         """-> ({layer: [b, s, P, 2C] = concat(frame out, global out)} for the kept layers only, the
         per-layer fitted fast weights (a list, empty for softmax mixers)).
@@ -85,19 +78,73 @@ class Aggregator(nnx.Module):
         view_mask [b, s] (1 real, 0 padding); fast_weights: frozen, per layer (localization queries);
         first_view False gives every view the other-view camera/register tokens.
         """
-        tokens, pos = self.embed(images_bs3hw, first_view, opts.layout)
-        grid_hw = tuple(d // self.patch_size for d in images_bs3hw.shape[-2:])
-        out, weights = {}, []
-        for i in range(len(self.frame_blocks)):
-            tokens = frame_step(self.frame_blocks[i], tokens, pos, opts)
-            frame_out = tokens
-            mix = self.mix_args(i, tokens.shape, grid_hw, opts, view_mask, fast_weights)
-            tokens, w = global_step(self.global_blocks[i], tokens, pos, mix)
-            if w is not None:
-                weights.append(w)
-            if i in self.kept_layers:
-                out[i] = jnp.concatenate([frame_out, tokens], axis=-1)
-        return out, weights
+        kept, weights, _ = aggregate(self, InMemory(images_bs3hw, opts, view_mask, first_view), fast_weights)
+        return kept, weights
+
+
+class InMemory:
+    """The aggregator's stages on whole arrays of all views, traced into one program (jit, grad and
+    shard_map callers; on a mesh each block shards itself through opts.layout). The streaming
+    scheduler (vggt3_jax.runtime.streaming) implements the same five stages over host minibatches."""
+
+    def __init__(self, images_bs3hw, opts: RunOptions, view_mask=None, first_view: bool = True):
+        self.images, self.opts, self.view_mask, self.first_view = images_bs3hw, opts, view_mask, first_view
+
+    def embed(self, agg: Aggregator):
+        tokens, self.pos = agg.embed(self.images, self.first_view, self.opts.layout)
+        self.grid = (tokens.shape[1], *(d // agg.patch_size for d in self.images.shape[-2:]), agg.patch_start_idx)
+        return tokens
+
+    def frame(self, block, tokens):
+        return frame_step(block, tokens, self.pos, self.opts)
+
+    def mix(self, block, tokens, frozen):
+        return global_step(block, tokens, self.pos, mix_args(self.view_mask, frozen, self.grid, self.opts))
+
+    keep = staticmethod(lambda frame_out, global_out: layer_output(frame_out, global_out))
+    camera_tokens = staticmethod(lambda frame_out, global_out: camera_tokens(frame_out, global_out))
+
+
+def aggregate(agg: Aggregator, stages, fast_weights=None):
+    """The aggregator's layer loop, the one both execution paths run: embed, then per layer a frame
+    block and a global block (softmax attention, or the TTT layer's fit + apply; with frozen
+    `fast_weights` apply only), keeping the layers the heads read.
+
+    stages: `InMemory` (whole arrays) or the streaming scheduler's (host minibatches); their token
+    values are opaque here. -> ({kept layer: stages.keep(frame out, global out)}, the per-layer
+    fast weights (TTT mixers; empty for softmax), the last layer's camera tokens).
+    """
+    tokens = stages.embed(agg)
+    kept, weights, cam = {}, [], None
+    last = len(agg.frame_blocks) - 1
+    for i in range(last + 1):
+        frame_out = stages.frame(agg.frame_blocks[i], tokens)
+        tokens, w = stages.mix(agg.global_blocks[i], frame_out, None if fast_weights is None else fast_weights[i])
+        if w is not None:
+            weights.append(w)
+        if i in agg.kept_layers:
+            kept[i] = stages.keep(frame_out, tokens)
+        if i == last:
+            cam = stages.camera_tokens(frame_out, tokens)
+    return kept, weights, cam
+
+
+def layer_output(frame_out, global_out):
+    """What the heads read of a kept layer: [b, s, P, 2C] = concat(frame block out, global block out)."""
+    return jnp.concatenate([frame_out, global_out], axis=-1)
+
+
+def camera_tokens(frame_out, global_out):
+    """The camera head's input of the last layer: each view's camera token of both blocks, [b, s, 2C]."""
+    return jnp.concatenate([frame_out[:, :, 0], global_out[:, :, 0]], axis=-1)
+
+
+def mix_args(view_mask_bs, fast_weights, grid, opts: RunOptions) -> MixArgs:
+    """What a global mixer gets besides tokens and positions: the per-token mask of these views, frozen
+    fast weights (or None: fit here) and the (s, h, w, patch_start) grid of views."""
+    p = grid[1] * grid[2] + grid[3]
+    return MixArgs(token_mask=None if view_mask_bs is None else jnp.repeat(view_mask_bs, p, axis=1),
+                   fast_weights=fast_weights, grid=grid, opts=opts)
 
 
 def frame_step(block, tokens_bspc, pos_p2, opts: RunOptions):

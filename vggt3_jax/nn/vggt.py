@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import jax.numpy as jnp
 from flax import nnx
 
 from vggt3_jax import parallel
 from vggt3_jax.config import ModelConfig
 from vggt3_jax.config.options import RunOptions
-from vggt3_jax.nn.aggregator import Aggregator
+from vggt3_jax.nn.aggregator import Aggregator, InMemory, aggregate
 from vggt3_jax.nn.camera_head import CameraHead
 from vggt3_jax.nn.dpt import DPTHead
 from vggt3_jax.nn.layers import KeyStream, Precision
@@ -30,20 +31,30 @@ class VGGT(nnx.Module):
         if cfg.track_head:
             self.track_head = TrackHead(cfg.track_head, heads, rngs)
 
-    def heads(self, layers: dict, hw: tuple[int, int], opts: RunOptions, cam_tokens=None, view_mask=None) -> dict:
-        """Predictions from the kept aggregator layers; `cam_tokens` overrides the camera head's input."""
-        cfg = self.config
-        out = {}
-        if cfg.camera_head:
-            cam = layers[cfg.aggregator.depth - 1][:, :, 0] if cam_tokens is None else cam_tokens
-            out.update(self.camera(cam, view_mask))
+    def heads(self, layers: dict, cam_tokens, hw: tuple[int, int], opts: RunOptions, view_mask=None,
+              map_cam_tokens=None) -> tuple[dict, object]:
+        """Predictions from the kept aggregator layers and the last layer's camera tokens (both from
+        `aggregate`) -> (predictions, the camera head's input tokens; see `camera`)."""
+        out, cam = self.camera(cam_tokens, view_mask, map_cam_tokens) if self.config.camera_head else ({}, None)
         out.update(self.dense(layers, hw, opts))
-        return out
+        return out, cam
 
-    def camera(self, cam_tokens_bsc, view_mask=None) -> dict:
-        """The camera head over all views' last-layer camera tokens [b, s, 2C]."""
+    def camera(self, cam_tokens_bsc, view_mask=None, map_cam_tokens=None) -> tuple[dict, object]:
+        """The camera head over all views' last-layer camera tokens [b, s, 2C] -> (pose_enc and
+        pose_enc_list of these views, the tokens the head attended over).
+
+        map_cam_tokens [b, s_map, 2C] (localization queries): a scene's mapping views' tokens go first,
+        as real views, so the queries' poses come out in the scene's frame; only the queries' poses
+        are returned, and the tokens returned are [mapping; query]."""
+        s_map = 0
+        if map_cam_tokens is not None:
+            s_map = map_cam_tokens.shape[1]
+            cam_tokens_bsc = jnp.concatenate([map_cam_tokens.astype(cam_tokens_bsc.dtype), cam_tokens_bsc], axis=1)
+            if view_mask is not None:
+                view_mask = jnp.concatenate([jnp.ones(view_mask.shape[:1] + (s_map,), view_mask.dtype), view_mask], 1)
         pose_list = self.camera_head(cam_tokens_bsc.astype(self.param_dtype), view_mask=view_mask)
-        return {"pose_enc": pose_list[-1], "pose_enc_list": pose_list}
+        pose_list = [p[:, s_map:] for p in pose_list]
+        return {"pose_enc": pose_list[-1], "pose_enc_list": pose_list}, cam_tokens_bsc
 
     def dense(self, layers: dict, hw: tuple[int, int], opts: RunOptions) -> dict:
         """The DPT depth and point heads; frames are independent, so on a mesh each device runs its own."""
@@ -68,8 +79,8 @@ class VGGT(nnx.Module):
         return self.aggregator.camera_token[...].dtype
 
     def __call__(self, images_bs3hw, opts: RunOptions, view_mask=None) -> dict:
-        layers, _ = self.aggregator(images_bs3hw, opts, view_mask)
-        return self.heads(layers, images_bs3hw.shape[-2:], opts, view_mask=view_mask)
+        layers, _, cam = aggregate(self.aggregator, InMemory(images_bs3hw, opts, view_mask))
+        return self.heads(layers, cam, images_bs3hw.shape[-2:], opts, view_mask)[0]
 
 
 def _dpt(head: DPTHead, layers: dict, hw, psi: int, opts: RunOptions):

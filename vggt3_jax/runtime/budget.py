@@ -13,6 +13,10 @@ import os
 import jax
 import numpy as np
 
+from vggt3_jax.config.options import ExecOptions
+from vggt3_jax.parallel import mesh_multiples
+from vggt3_jax.runtime.core import compiled_bytes, lower
+
 log = logging.getLogger("vggt3_jax")
 
 FRACTION = 0.8  # of the free memory: headroom for the allocator and the host<->device copies
@@ -38,44 +42,36 @@ def free_device_bytes(device=None) -> int:
     return host_available_bytes()
 
 
-def footprint(model, mode: str, images, views: int, *, mesh=None, **kw) -> int:
+def footprint(model, mode: str, images, views: int, opts: ExecOptions, **call) -> int:
     """Compiled device bytes of one in-memory call on `views` views per device (images' b, h, w)."""
-    from vggt3_jax.parallel import mesh_multiples
-    from vggt3_jax.runtime import lower
-    from vggt3_jax.runtime.streaming import compiled_bytes
-
     b, _, c, h, w = np.shape(images)
-    probe = jax.ShapeDtypeStruct((b, views * mesh_multiples(mesh)[1], c, h, w), np.float32)
-    return compiled_bytes(lower(model, mode, probe, mesh=mesh, **kw).compile())
+    probe = jax.ShapeDtypeStruct((b, views * mesh_multiples(opts.mesh)[1], c, h, w), np.float32)
+    return compiled_bytes(lower(model, mode, probe, opts.replace(stream_chunk=None), **call).compile())
 
 
-def choose_chunk(model, mode: str, images, *, mesh=None, budget: int | None = None, **kw) -> int | None:
+def choose_chunk(model, mode: str, images, opts: ExecOptions, **call) -> int | None:
     """Views per device per streamed step (None: the whole call fits in memory).
 
-    budget: device bytes allowed (default FRACTION × free_device_bytes()). The first guess is affine
-    in the views from the footprints at 1 and 2 views; it shrinks until its compiled footprint fits.
-    Raises MemoryError when even one view per step does not fit.
+    The budget is opts.memory_budget device bytes (default FRACTION × free_device_bytes()). The first
+    guess is affine in the views from the footprints at 1 and 2 views; it shrinks until its compiled
+    footprint fits. Raises MemoryError when even one view per step does not fit. call: the call's
+    scene / internals (view_mask and query_points are the probes' own).
     """
-    from vggt3_jax.parallel import mesh_multiples
-
-    kw.pop("view_mask", None)  # the probes have their own view counts; every probe view is real
-    if model.config.mixer.kind != "ttt":  # softmax attends over all views at once: it cannot stream
-        return None
-    if budget is None:
-        budget = int(FRACTION * free_device_bytes())
-    per_device = -(-np.shape(images)[1] // mesh_multiples(mesh)[1])
-    fits = lambda v: footprint(model, mode, images, v, mesh=mesh, **kw) <= budget  # noqa: E731
-    if fits(per_device):
+    call = {k: v for k, v in call.items() if k in ("scene", "internals")}
+    budget = opts.memory_budget if opts.memory_budget is not None else int(FRACTION * free_device_bytes())
+    per_device = -(-np.shape(images)[1] // mesh_multiples(opts.mesh)[1])
+    size = lambda v: footprint(model, mode, images, v, opts, **call)  # noqa: E731
+    if size(per_device) <= budget:
         log.info("stream_chunk='auto': all %d views per device fit %.0f MiB: in memory", per_device,
                  budget / 2**20)
         return None
-    one = footprint(model, mode, images, 1, mesh=mesh, **kw)
+    one = size(1)
     if one > budget:
         raise MemoryError(f"one view per device per step needs {one / 2**20:,.0f} MiB; the budget is "
                           f"{budget / 2**20:,.0f} MiB")
-    slope = max(footprint(model, mode, images, 2, mesh=mesh, **kw) - one, 1)
+    slope = max(size(2) - one, 1)
     chunk = int(min(per_device - 1, 1 + (budget - one) // slope))
-    while chunk > 1 and not fits(chunk):
+    while chunk > 1 and size(chunk) > budget:
         chunk = min(chunk - 1, chunk * 3 // 4)
     log.info("stream_chunk='auto': %d of %d views per device per step fit %.0f MiB", chunk, per_device,
              budget / 2**20)

@@ -19,6 +19,7 @@ import numpy as np
 
 from vggt3_jax.io.atomic import atomic_file
 from vggt3_jax.ops.ttt import FastWeights
+from vggt3_jax.parallel import gather
 
 SCENE_FORMAT = 1
 
@@ -38,8 +39,6 @@ class Scene:
     def from_run(cls, model, preds: dict, extras: dict) -> Scene:
         """The scene a `map` run fitted: its fast weights, camera tokens and poses, as host arrays (a
         sharded or multi-host map gives every process the whole scene; `query` needs no mesh)."""
-        from vggt3_jax.parallel import gather
-
         weights, cam, pose = gather((list(extras["fast_weights"]), extras["cam_tokens"], preds["pose_enc"]))
         return cls([FastWeights(*w) for w in weights], cam, pose, model.config.to_dict(),
                    tuple(preds["images"].shape[-2:]), extras["ttt_steps"])

@@ -1,16 +1,16 @@
-"""The same network run over host minibatches of views: VGG-T³ for N views beyond device memory.
+"""The same network scheduled over host minibatches of views: VGG-T³ for N views beyond device memory.
 
-Per layer, views pass through the device(s) in minibatches while the tokens of all views wait in
-host memory: pinned host memory where the backend has it (`jax.device_put` to the `pinned_host`
-memory kind: the copy is asynchronous and each device's shard stays on its own host, so several
-processes never gather the tokens), else host numpy copies. Every step is a module's own method
-(`Aggregator.embed`, `frame_step`, `global_grad`, `global_step`, `VGGT.camera`, `VGGT.dense`) jitted
-on that module's split state. The TTT fit is `FastWeightAttention.fit` with a gradient function
-that sums the minibatches' gradients (the fit is a sum over tokens), followed by one update; the
-apply is one more pass. Only the layers the heads read are kept, and every output leaves the device
-as it is produced. The last minibatch is padded with masked views (the runtime pads to a multiple of
-the minibatch), so every pass reuses one compiled shape. On a mesh, each device streams its own
-share of every minibatch.
+Only scheduling lives here. The layer loop is the aggregator's own (`nn.aggregator.aggregate`); this
+module supplies its stages (`_Streamed`) as passes of jitted module steps over the minibatches, and
+schedules the heads (`VGGT.camera` once over all views' camera tokens, `VGGT.dense` per minibatch)
+into the caller's sink. Per layer the tokens of all views wait in host memory between passes: pinned
+host memory where the backend has it (`jax.device_put` to the `pinned_host` memory kind: the copy is
+asynchronous and each device's shard stays on its own host, so processes never gather the tokens),
+else host numpy copies, or files in the sink's scratch folder. The TTT fit is
+`FastWeightAttention.fit` with a gradient function that sums the minibatches' gradients (the fit is a
+sum over tokens); the apply is one more pass. The last minibatch is padded with masked views (the
+runtime pads to a multiple of the minibatch), so every pass reuses one compiled shape. On a mesh,
+each device streams its own share of every minibatch.
 """
 
 from __future__ import annotations
@@ -25,12 +25,21 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from vggt3_jax import parallel
-from vggt3_jax.config.options import MixArgs, RunOptions
-from vggt3_jax.io.store import PaddedViews, Spill
-from vggt3_jax.nn.aggregator import frame_step, global_grad, global_step
+from vggt3_jax.config.options import HOST_OFFLOAD, RunOptions
+from vggt3_jax.io.store import Spill
+from vggt3_jax.nn.aggregator import (
+    aggregate,
+    camera_tokens,
+    frame_step,
+    global_grad,
+    global_step,
+    layer_output,
+    mix_args,
+)
+from vggt3_jax.nn.ttt_attention import FastWeightAttention
 from vggt3_jax.ops import ttt
 from vggt3_jax.ops.rope import patch_positions
-from vggt3_jax.runtime import mesh_scope
+from vggt3_jax.runtime.core import ViewSource, compiled_bytes, mesh_scope
 
 
 @functools.partial(jax.jit, static_argnames=("fn", "graphdef", "static", "precision"))
@@ -44,45 +53,41 @@ def _embed(agg, images, first_view, layout):
     return agg.embed(images, first_view, layout)[0]
 
 
-def _mix(mask_bs, w, grid, opts, p):
-    return MixArgs(token_mask=jnp.repeat(mask_bs, p, axis=1), fast_weights=w, grid=grid, opts=opts)
-
-
 def _grad(block, tokens, pos, mask, w, grid, opts):
-    return global_grad(block, tokens, pos, _mix(mask, None, grid, opts, tokens.shape[2]), w)
+    return global_grad(block, tokens, pos, mix_args(mask, None, grid, opts), w)
 
 
-def _apply(block, tokens, pos, mask, w, grid, opts):
-    return global_step(block, tokens, pos, _mix(mask, w, grid, opts, tokens.shape[2]))[0]
+def _mix(block, tokens, pos, mask, w, grid, opts):
+    return global_step(block, tokens, pos, mix_args(mask, w, grid, opts))[0]
 
 
 def _update(attn, w, g, ref):
     return ttt.muon_update(w, g, ref, **attn.update_kw())
 
 
-def _camera(module, cam, mask):
-    return module.camera(cam, mask)
+def _camera(module, cam, mask, map_cam):
+    return module.camera(cam, mask, map_cam)
 
 
 @jax.jit  # jitted, not eager: an eager slice transfers its indices to the device
 def _camera_tokens(frame_out, global_out):
-    return jnp.concatenate([frame_out[:, :, 0], global_out[:, :, 0]], axis=-1)
+    return camera_tokens(frame_out, global_out)
 
 
-def _dense(module, pairs, hw, opts):  # the heads read [frame; global] of each kept layer
-    return module.dense({i: jnp.concatenate(p, axis=-1) for i, p in pairs.items()}, hw, opts)
+def _dense(module, pairs, hw, opts):
+    return module.dense({i: layer_output(*p) for i, p in pairs.items()}, hw, opts)
 
 
-def offload_kind(mesh, sink=None, requested: str = "auto") -> str:
-    """Where the tokens wait: "pinned_host" where every device has that memory and no sink spills them
-    to disk, else "numpy" (forced either way by `requested`)."""
-    if requested not in ("auto", "pinned_host", "numpy"):
-        raise ValueError(f"host_offload must be 'auto', 'pinned_host' or 'numpy', got {requested!r}")
+def offload_kind(mesh, scratch: str | None = None, requested: str = "auto") -> str:
+    """Where the tokens wait: "pinned_host" where every device has that memory and no scratch folder
+    takes them, else "numpy" (forced either way by `requested`)."""
+    if requested not in HOST_OFFLOAD:
+        raise ValueError(f"host_offload must be one of {HOST_OFFLOAD}, got {requested!r}")
     devices = jax.local_devices() if mesh is None else mesh.local_devices
-    pinned = sink is None and all("pinned_host" in {m.kind for m in d.addressable_memories()} for d in devices)
+    pinned = scratch is None and all("pinned_host" in {m.kind for m in d.addressable_memories()} for d in devices)
     if requested == "pinned_host" and not pinned:
         raise ValueError("host_offload='pinned_host': this backend has no pinned host memory"
-                         + (" (or an output sink spills the tokens to disk)" if sink is not None else ""))
+                         + (" (or the output sink spills the tokens to a scratch folder)" if scratch else ""))
     return "pinned_host" if (pinned and requested != "numpy") else "numpy"
 
 
@@ -131,63 +136,31 @@ class _Device:
         return parallel.global_array(x, NamedSharding(self.mesh, P()))
 
 
-def compiled_bytes(compiled) -> int:
-    """Device bytes of one compiled program: arguments + outputs + temporaries − aliased."""
-    m = compiled.memory_analysis()
-    return int(m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes - m.alias_size_in_bytes)
-
-
 def stream(model, mode: str, inp, chunk: int, opts: RunOptions, mesh=None, stats: dict | None = None,
            sink=None, host_offload: str = "auto"):
     """(predictions, extras) of `forward(mode)` with views streamed `chunk` per device at a time.
 
     inp: the runtime's padded host inputs (views a multiple of chunk × the mesh's views axis; images
-    may be on disk, a `store.PaddedViews`). Outputs are host numpy arrays. stats (a dict) receives
-    `peak_device_bytes`. sink (a `sink.OutputSink`): the dense outputs go to it as each minibatch
-    leaves the device (they are not returned), and the tokens kept between layers to its scratch
-    folder, so host memory holds a few minibatches whatever the number of views. host_offload: where
-    the tokens wait ("auto": `offload_kind`; stats receives `host_offload`, the one used).
+    anything with `shape`, `dtype` and view slices `images[:, a:e]`). The camera outputs are returned
+    as host numpy arrays; the dense per-view outputs go to `sink.put(key, first_view, block)` as
+    each minibatch leaves the device. stats (a dict) receives `peak_device_bytes` and `host_offload`.
+    sink.scratch: a folder for the tokens kept between layers (host memory then holds a few minibatches
+    whatever the number of views), or None: they wait in host memory, pinned host memory where every
+    device has it, numpy copies otherwise (host_offload forces either).
     """
     cfg = model.config
     module = nnx.merge(model.graphdef, model.placed_state(mesh))
-    agg = module.aggregator
-    offload = offload_kind(mesh, sink, host_offload)
+    scratch = sink.scratch
+    offload = offload_kind(mesh, scratch, host_offload)
     dev = _Device(mesh, cfg.matmul_precision, stats is not None, offload)
-    host = Spill(None if sink is None else sink.scratch)
-    mask = parallel.gather(inp.view_mask)
-    images = inp.images if isinstance(inp.images, PaddedViews) else parallel.gather(inp.images)
-    b, total, _, hh, ww = images.shape
-    per_step = chunk * parallel.mesh_multiples(mesh)[1]
-    spans = [(j, j + per_step) for j in range(0, total, per_step)]
-    grid = (per_step, hh // cfg.patch_size, ww // cfg.patch_size, agg.patch_start_idx)
-    pos = jax.device_put(np.asarray(patch_positions(*grid[1:])))
-    first = mode != "query"
-    up = lambda h: dev.up(h if isinstance(h, jax.Array) else host.get(h))  # noqa: E731
+    stages = _Streamed(dev, Spill(scratch), inp, chunk, mesh, opts, first_view=mode != "query")
     with mesh_scope(mesh):
-        tokens = [host.put(f"tokens{j}", dev.keep(dev.run(_embed, agg, dev.up(images[:, a:e]),
-                                                          static=(first and a == 0, opts.layout))))
-                  for j, (a, e) in enumerate(spans)]
-        kept, weights, cam = {}, [], []
-        for i in range(cfg.aggregator.depth):
-            fblk, gblk = agg.frame_blocks[i], agg.global_blocks[i]
-            tokens = [host.put(f"tokens{j}", dev.keep(dev.run(frame_step, fblk, up(t), pos, static=(opts,))))
-                      for j, t in enumerate(tokens)]
-            w = inp.fast_weights[i] if mode == "query" else _fit(dev, gblk, tokens, up, mask, spans, pos, grid, opts)
-            weights.append(w)
-            if i in agg.kept_layers:
-                kept[i] = []
-            for j, (t, (a, e)) in enumerate(zip(tokens, spans)):
-                x = up(t)
-                out = dev.run(_apply, gblk, x, pos, dev.up(mask[:, a:e]), w, static=(grid, opts))
-                out_h = dev.keep(out)
-                if i in kept:  # the heads read [frame; global] of the kept layers (own files when spilled)
-                    kept[i].append((host.put(f"layer{i}_{j}_frame", t), host.put(f"layer{i}_{j}_global", out_h)))
-                if i == cfg.aggregator.depth - 1:  # the camera head's [frame; global] camera tokens, small
-                    cam.append(dev.down(_camera_tokens(x, out)))
-                tokens[j] = host.put(f"tokens{j}", out_h)
-        preds, extras = _heads(dev, module, mode, kept, cam, up, mask, spans, (hh, ww), opts, inp, sink)
+        kept, weights, cam = aggregate(module.aggregator, stages, inp.fast_weights)
+        preds, extras = _heads(dev, stages, module, kept, cam, inp, sink)
     if mode == "map":
         extras["fast_weights"] = weights
+    if mode == "predict":
+        extras.pop("cam_tokens", None)
     if opts.internals:
         extras["layers"] = {i: np.concatenate([np.concatenate([dev.host(f), dev.host(g)], -1) for f, g in v], axis=1)
                             for i, v in kept.items()}
@@ -196,51 +169,84 @@ def stream(model, mode: str, inp, chunk: int, opts: RunOptions, mesh=None, stats
     return preds, extras
 
 
-def _fit(dev, blk, tokens, up, mask, spans, pos, grid, opts):
-    """FastWeightAttention.fit with G summed over the host minibatches (one pass per inner step)."""
-    b = tokens[0].shape[0]
-    attn = blk.attn
+class _Streamed:
+    """`aggregate`'s stages over host minibatches: a token value is the list of every minibatch's
+    tokens (host handles), each stage one pass of jitted module steps over the minibatches."""
 
-    def grad_fn(w):
+    def __init__(self, dev, host, inp, chunk, mesh, opts, first_view):
+        self.dev, self.host, self.opts, self.first_view = dev, host, opts, first_view
+        images = inp.images  # a ViewSource is read a span at a time; arrays come to the host once
+        self.images = images if isinstance(images, ViewSource) else parallel.gather(images)
+        self.mask = parallel.gather(inp.view_mask)
+        b, total, _, self.hh, self.ww = self.images.shape
+        per_step = chunk * parallel.mesh_multiples(mesh)[1]
+        self.spans = [(j, j + per_step) for j in range(0, total, per_step)]
+        self.passes = 0
+
+    def up(self, h):
+        return self.dev.up(h if isinstance(h, jax.Array) else self.host.get(h))
+
+    def _pass(self, outs):
+        """One pass's outputs kept; spilled, passes alternate between two slots: a pass never overwrites
+        its own input, and a kept layer is copied out before the slot comes round again."""
+        self.passes += 1
+        return [self.host.put(f"tokens{self.passes % 2}_{j}", self.dev.keep(o)) for j, o in enumerate(outs)]
+
+    def embed(self, agg):
+        p = agg.patch_size
+        self.grid = (self.spans[0][1], self.hh // p, self.ww // p, agg.patch_start_idx)
+        self.pos = jax.device_put(np.asarray(patch_positions(*self.grid[1:])))
+        return self._pass(self.dev.run(_embed, agg, self.dev.up(_span(self.images, a, e)),
+                                       static=(self.first_view and a == 0, self.opts.layout)) for a, e in self.spans)
+
+    def frame(self, block, tokens):
+        return self._pass(self.dev.run(frame_step, block, self.up(t), self.pos, static=(self.opts,)) for t in tokens)
+
+    def mix(self, block, tokens, frozen):
+        w = frozen
+        if w is None and isinstance(block.attn, FastWeightAttention):  # the TTT fit: G summed over minibatches
+            w = block.attn.fit(lambda w: self._grad(block, tokens, w), self.mask.shape[0],
+                               jnp.promote_types(tokens[0].dtype, jnp.float32), self.opts.ttt_steps,
+                               update=lambda w, g, ref: self.dev.run(_update, block.attn, w, g, ref))
+        outs = self._pass(self.dev.run(_mix, block, self.up(t), self.pos, self.dev.up(self.mask[:, a:e]), w,
+                                       static=(self.grid, self.opts)) for t, (a, e) in zip(tokens, self.spans))
+        return outs, w
+
+    def _grad(self, block, tokens, w):
         g = None
-        for t, (a, e) in zip(tokens, spans):
-            part = dev.run(_grad, blk, up(t), pos, dev.up(mask[:, a:e]), w, static=(grid, opts))
+        for t, (a, e) in zip(tokens, self.spans):
+            part = self.dev.run(_grad, block, self.up(t), self.pos, self.dev.up(self.mask[:, a:e]), w,
+                                static=(self.grid, self.opts))
             g = part if g is None else jax.tree.map(jnp.add, g, part)
         return g
 
-    def update(w, g, ref):
-        return dev.run(_update, attn, w, g, ref)
+    def keep(self, frame_out, global_out):
+        """A kept layer: its frame and global halves, each minibatch in its own files when spilled."""
+        i = self.passes
+        return [(self.host.put(f"layer{i}_{j}_frame", f), self.host.put(f"layer{i}_{j}_global", g))
+                for j, (f, g) in enumerate(zip(frame_out, global_out))]
 
-    dtype = jnp.promote_types(tokens[0].dtype, jnp.float32)  # tokens: arrays or DiskArrays, both have a dtype
-    return attn.fit(grad_fn, b, dtype, opts.ttt_steps, update=update)
+    def camera_tokens(self, frame_out, global_out):  # [b, s, 2C] of every view: small, kept on the host
+        return np.concatenate([self.dev.down(_camera_tokens(self.up(f), self.up(g)))
+                               for f, g in zip(frame_out, global_out)], axis=1)
 
 
-def _heads(dev, module, mode, kept, cam_parts, up, mask, spans, hw, opts, inp, sink):
-    cfg = module.config
+def _span(images, a, e):
+    return images.span(a, e) if isinstance(images, ViewSource) else images[:, a:e]
+
+
+def _heads(dev, stages, module, kept, cam, inp, sink):
+    """The heads as `VGGT.heads` runs them, scheduled: the camera head once over every view's camera
+    token (one [b, N, 2C] step), the dense heads a minibatch at a time into the sink."""
     preds, extras = {}, {}
-    if cfg.camera_head:
-        cam = np.concatenate(cam_parts, axis=1)
-        cam_mask = mask
-        if mode == "query":
-            map_cam = np.asarray(inp.map_cam_tokens).astype(cam.dtype)
-            cam = np.concatenate([map_cam, cam], axis=1)
-            cam_mask = np.concatenate([np.ones(map_cam.shape[:2], mask.dtype), mask], axis=1)
-        # the camera head attends over all views' camera tokens: one [b, N, 2C] step
-        out = dev.down(dev.run(_camera, module, dev.replicated(cam), dev.replicated(cam_mask)))
-        s_map = cam.shape[1] - mask.shape[1]
-        preds["pose_enc"] = out["pose_enc"][:, s_map:]
-        preds["pose_enc_list"] = [p[:, s_map:] for p in out["pose_enc_list"]]
-        if mode != "predict":
-            extras["cam_tokens"] = cam
-    dense = []
-    for j, (a, _) in enumerate(spans):
-        d = dev.down(dev.run(_dense, module, {i: (up(kept[i][j][0]), up(kept[i][j][1])) for i in kept},
-                             static=(hw, opts)))
-        if sink is None:
-            dense.append(d)
-        else:  # straight to disk: nothing of it stays in memory
-            for k, v in d.items():
-                sink.put(k, a, v)
-    for k in (dense[0] if dense else {}):
-        preds[k] = np.concatenate([d[k] for d in dense], axis=1)
+    if module.config.camera_head:
+        map_cam = None if inp.map_cam_tokens is None else dev.replicated(np.asarray(inp.map_cam_tokens))
+        out, cam_all = dev.run(_camera, module, dev.replicated(cam), dev.replicated(stages.mask), map_cam)
+        preds = dev.down(out)
+        extras["cam_tokens"] = dev.down(cam_all)
+    for j, (a, _) in enumerate(stages.spans):
+        pairs = {i: (stages.up(v[j][0]), stages.up(v[j][1])) for i, v in kept.items()}
+        d = dev.down(dev.run(_dense, module, pairs, static=((stages.hh, stages.ww), stages.opts)))
+        for k, v in d.items():
+            sink.put(k, a, v)
     return preds, extras

@@ -19,10 +19,13 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from vggt3_jax import parallel, runtime
+from vggt3_jax.checkpoints.linearization import linearize, ttt_config
 from vggt3_jax.checkpoints.load import load_model
+from vggt3_jax.config import MixerConfig, resolve_config
 from vggt3_jax.io.atomic import atomic_file, raise_if_interrupted
 from vggt3_jax.model import Model, build_model
 from vggt3_jax.train.data import Batches
+from vggt3_jax.train.monitor import Monitor
 from vggt3_jax.train.pipeline import Share, pipeline
 from vggt3_jax.train.step import TrainConfig, schedule, shared_step, split
 
@@ -36,14 +39,12 @@ def init_model(init: str, config, seed: int = 0, mixer: str = "ttt") -> Model:
 
     From scratch the global mixer is `mixer` (ttt, or a softmax variant for the VGGT baseline).
     """
-    from vggt3_jax.checkpoints.linearization import linearize, ttt_config
-    from vggt3_jax.config import MixerConfig, resolve_config
 
     if init == "scratch":
         cfg = resolve_config(config)
         if mixer == "ttt":
-            return build_model(cfg if cfg.mixer.kind == "ttt" else ttt_config(cfg), seed=seed)
-        if cfg.mixer.kind == "ttt":
+            return build_model(cfg if cfg.is_ttt else ttt_config(cfg), seed=seed)
+        if cfg.is_ttt:
             raise ValueError(f"--mixer {mixer} needs a VGGT config, not the TTT config {cfg.name!r}")
         return build_model(cfg.replace(mixer=MixerConfig(kind=mixer)), seed=seed)
     kind, _, path = init.partition(":")
@@ -148,8 +149,6 @@ class Trainer:
 
     def run(self, steps: int, progress: bool = True, log_every: int = 1) -> list[dict]:
         from tqdm import tqdm
-
-        from vggt3_jax.train.monitor import Monitor
 
         if steps > self.cfg.steps:
             raise ValueError(f"run to step {steps}: the schedule (TrainConfig.steps) ends at {self.cfg.steps}")

@@ -13,6 +13,9 @@ import os
 
 import numpy as np
 
+from vggt3_jax.data.scenes import load_scene
+from vggt3_jax.eval.protocols import evaluate
+
 
 def flat(d: dict, prefix: str = "") -> dict:
     """Nested metrics -> {"a.b": value} with numbers only."""
@@ -62,16 +65,12 @@ class HeldOut:
     """evaluate(model) -> {"<scene>/...": value, "mean/...": value} over held-out scene folders."""
 
     def __init__(self, folders: list[str], views: int | None = None, ttt_steps: int = 2):
-        from vggt3_jax.data.scenes import load_scene
-
         if not folders:
             raise ValueError("no held-out scenes to evaluate")
         self.scenes = {os.path.basename(os.path.normpath(f)): load_scene(f) for f in folders}
         self.views, self.ttt_steps = views, ttt_steps
 
     def __call__(self, model) -> dict:
-        from vggt3_jax.eval.protocols import evaluate
-
         per = {name: flat(evaluate(model, sc, num_views=self.views, ttt_steps=self.ttt_steps, localization=False))
                for name, sc in self.scenes.items()}
         keys = sorted({k for r in per.values() for k in r})

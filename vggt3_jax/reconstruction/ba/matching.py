@@ -11,11 +11,12 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from vggt3_jax.data.images import InputError, read_image
+
 
 def original_gray(frame, model_img_3hw) -> np.ndarray:
     """The original image of a view as uint8 gray: re-read from its file, or (video frames, arrays) the
     model input warped back to the original size."""
-    from vggt3_jax.data.images import InputError, read_image
 
     h, w = frame.orig_hw
     try:

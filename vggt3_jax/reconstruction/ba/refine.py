@@ -23,7 +23,9 @@ import sys
 import numpy as np
 
 from vggt3_jax.data.preprocess import intrinsics_to_model, intrinsics_to_original
+from vggt3_jax.ops.geometry import extri_intri_to_pose_encoding, unproject_depth_map_to_point_map
 from vggt3_jax.reconstruction.ba.matching import correspondences, largest_component, lift, project, triangulate
+from vggt3_jax.reconstruction.ba.tracks import correspondences as tracked
 
 
 @dataclasses.dataclass
@@ -169,7 +171,6 @@ def with_intrinsics(rec, K_orig):
 def with_cameras(rec, extrinsic, intrinsic):
     """`rec` with these cameras ([S, 3, 4] camera-from-world, [S, 3, 3] at model size) and the outputs
     that depend on them (pose encoding, points from depth) recomputed."""
-    from vggt3_jax.ops.geometry import extri_intri_to_pose_encoding, unproject_depth_map_to_point_map
 
     p = dict(rec.predictions)
     p["extrinsic"], p["intrinsic"] = np.asarray(extrinsic, np.float32), np.asarray(intrinsic, np.float32)
@@ -210,7 +211,6 @@ def refine(rec, *, intrinsics=None, fix_intrinsics: bool | None = None, max_feat
     if tracker is None:
         kps, kps_m, tracks = correspondences(rec, max_features, max_pairs, thresh, epipolar)
     else:
-        from vggt3_jax.reconstruction.ba.tracks import correspondences as tracked
 
         kps, kps_m, tracks = tracked(rec, tracker, queries=track_queries, max_points=track_points,
                                      thresh_px=thresh, epipolar_px=epipolar)
