@@ -2,9 +2,10 @@
 fails CI.
 
 * ```python blocks run, per file in order, in one namespace per file, against the tiny models. The blocks
-  name real checkpoints ("VGGT-1B", "vgg-ttt") and a photo folder; here those are a Hugging Face-style
-  folder of the tiny fixture VGGT weights (track head included), the bundled (trained) demo VGG-T³ and the
-  bundled example photos, in a fresh folder per file. The blocks' 294×518 random arrays become 42×70 (the
+  name real checkpoints ("VGGT-1B", "vgg-ttt", the id "facebook/VGGT-1B") and a photo folder; here those are
+  a Hugging Face-style folder of the tiny fixture VGGT weights (track head included; the id resolves to it
+  through an offline hub cache), the bundled (trained) demo VGG-T³ and the bundled example photos, in a
+  fresh folder per file. The blocks' 294×518 random arrays become 42×70 (the
   tiny models' own scale, query points scaled with them): at 294×518 the README's blocks compiled ~15
   programs and took 160–270 s of the suite; each replaced text must still be in the docs.
 * ```bash blocks: every command that runs one of the project's command lines (infer.py, eval.py, train.py,
@@ -315,6 +316,11 @@ def _fixtures(folder):
     sd = load_file(assemble_weights("vggt_tiny", weights))
     sd.update(load_file(fixture_path("vggt_track_tiny", "track_weights.safetensors")))
     save_file(sd, weights)
+    snapshot = folder / "hf" / "hub" / "models--facebook--VGGT-1B" / "snapshots" / ("0" * 40)  # the hub's layout
+    os.makedirs(snapshot)
+    os.makedirs(snapshot.parent.parent / "refs")
+    (snapshot.parent.parent / "refs" / "main").write_text("0" * 40)
+    os.symlink(weights, snapshot / "model.safetensors")  # load_model("facebook/VGGT-1B"): the same tiny VGGT
     shutil.copytree(os.path.join(ROOT, "vggt3_jax", "demo", "model"), folder / "vgg-ttt")
     shutil.copytree(os.path.join(ROOT, "vggt3_jax", "demo", "example"), folder / "photos")
 
@@ -331,6 +337,10 @@ def test_the_readme_has_a_python_example():
 def test_every_python_block_runs(doc, tmp_path, monkeypatch):
     _fixtures(tmp_path)
     monkeypatch.chdir(tmp_path)
+    for var in ("HF_HUB_CACHE", "HUGGINGFACE_HUB_CACHE"):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv("HF_HOME", str(tmp_path / "hf"))  # Hugging Face ids: this cache only, never a download
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     code = blocks(doc, "python")
     namespace: dict = {}
     ran = []

@@ -1,4 +1,6 @@
-"""load_model: official weights (.safetensors / .pt), Hugging Face folders and saved models -> Model.
+"""load_model: official weights (.safetensors / .pt), Hugging Face folders and ids, saved models -> Model.
+
+What a name means ("demo", a path, a Hugging Face id) is checkpoints.names' rule.
 
 The architecture comes from, in order: `config=`; a saved model's own config; a Hugging Face
 folder's config.json (both published shapes: VGGT-1B's constructor kwargs and VGG-T³'s hydra-style
@@ -11,12 +13,13 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
 from typing import Any
 
 import numpy as np
 from flax import nnx
 
-from vggt3_jax.checkpoints import saved
+from vggt3_jax.checkpoints import names, saved
 from vggt3_jax.checkpoints.convert import CheckpointMismatchError, check, convert, mapping
 from vggt3_jax.checkpoints.readers import hub_config, read_state_dict
 from vggt3_jax.config import ModelConfig, preset, resolve_config
@@ -27,8 +30,6 @@ from vggt3_jax.nn.vggt import VGGT
 
 log = logging.getLogger("vggt3_jax")
 AUTO_PRESETS = ("vggt_1b", "vggt3_1b", "tiny", "tiny_ttt", "tiny_track")  # tried in order when the weights decide
-DEMO_MODEL = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "demo", "model")
-SHORT_NAMES = {"demo": DEMO_MODEL}  # names that mean a bundled model when no such path exists
 
 
 def abstract_module(cfg: ModelConfig) -> VGGT:
@@ -109,20 +110,20 @@ def _check_finite(flat: dict, source: str):
 
 def load_model(path: str, config: Any = None, dtype: str = "float32", *, strict: bool = True,
                progress: bool = True) -> Model:
-    """Load an official weights file (.safetensors / .pt), a Hugging Face folder, or a saved model
-    ("demo" names the bundled demo model).
+    """Load an official weights file (.safetensors / .pt), a Hugging Face folder or model id ("org/name",
+    through huggingface_hub's cache; HF_HUB_OFFLINE=1: the cache only), or a saved model. "demo" always
+    names the bundled demo model; an existing path wins over an id of the same name.
 
     `config` may be a ModelConfig, a preset name, or a JSON file in the official constructor-argument
     format; by default it comes from the saved model / the folder's config.json / the checkpoint's shapes.
     The returned Model's weights are on the default device.
     """
     check_dtype(dtype)
-    path = os.fspath(path)
-    if not os.path.exists(path) and path in SHORT_NAMES:
-        path = SHORT_NAMES[path]
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"checkpoint {path!r} does not exist (download the official weights yourself; "
-                                "the README's 'Real checkpoints' section says how)")
+    source = names.resolve(path)
+    log.info(source.line)
+    if progress and source.notable:  # an id's cached folder, or a name that could have meant another thing
+        print(source.line, file=sys.stderr)
+    path = source.path
     if os.path.isdir(path) and saved.is_saved_model(path):
         cfg = resolve_config(config) if config is not None else ModelConfig.from_dict(saved.read_saved_config(path))
         cfg = cfg.replace(dtype=dtype)

@@ -13,6 +13,7 @@ import resource
 import sys
 import time
 
+from vggt3_jax.checkpoints.names import DEMO_DIR  # the bundled model/ and example/ (vggt3_jax/demo)
 from vggt3_jax.cli.common import (
     UsageError,
     add_run_args,
@@ -23,12 +24,13 @@ from vggt3_jax.cli.common import (
 )
 
 COMMANDS = ("reconstruct", "localize", "convert", "view")
-DEMO_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "demo")  # model/ and example/
 
 
 def _add_model_args(p, fits: bool = True):
-    add_run_args(p, checkpoint_help="weights file (.safetensors/.pt), Hugging Face folder or saved model "
-                                    "(default: the bundled demo model)", fits=fits)
+    add_run_args(p, checkpoint_help="weights file (.safetensors/.pt), Hugging Face folder, Hugging Face id "
+                                    "(org/name, e.g. facebook/VGGT-1B: through the hub cache), saved model, "
+                                    "or demo (default: the bundled demo model; a local folder named demo is "
+                                    "./demo)", fits=fits)
     p.add_argument("--model", choices=["vggt", "vggt3", "auto"], default="auto",
                    help="the kind of model the checkpoint must be (default: whatever it is)")
     p.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32")
@@ -68,7 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_model_args(q, fits=False)  # the scene's fast weights are fitted already: no --ttt-steps
     q.add_argument("--output", help="write poses.json here (default: the scene folder)")
     c = sub.add_parser("convert", help="convert an official checkpoint once into a fast-loading saved model")
-    c.add_argument("checkpoint")
+    c.add_argument("checkpoint", help="as --checkpoint: a weights file, Hugging Face folder or id, saved model")
     c.add_argument("output")
     c.add_argument("--config")
     c.add_argument("--overwrite", action="store_true")
@@ -102,7 +104,7 @@ def load(args):
         ckpt = os.path.join(DEMO_DIR, "model")
         if not os.path.isdir(ckpt):
             raise UsageError("no bundled demo model in this installation; pass --checkpoint (a VGGT or "
-                             "VGG-T³ weights file, Hugging Face folder or saved model; see the README)")
+                             "VGG-T³ weights file, Hugging Face folder or id, or saved model; see the README)")
     model = vggt3_jax.load_model(ckpt, config=args.config, dtype=args.dtype, progress=True)
     if args.size is None:  # every model runs at its own image size by default (518 for the official ones)
         args.size = model.config.dino.img_size
