@@ -114,7 +114,7 @@ def test_official_crop_and_pad_sizes():
 def test_mixed_sizes_pad_white_and_intrinsics_map_back(tmp_path):
     cv2.imwrite(str(tmp_path / "a.png"), _rgb(300, 400))
     cv2.imwrite(str(tmp_path / "b.png"), _rgb(400, 300))
-    images, frames = load_images(str(tmp_path), mode="crop", target=70)
+    images, frames = load_images(str(tmp_path), mode="crop", size=70)
     assert images.shape == (2, 3, 70, 70) and [f.orig_hw for f in frames] == [(300, 400), (400, 300)]
     assert images[0, :, 0, 0].tolist() == [1.0, 1.0, 1.0]  # landscape padded to 70 rows with white
     K = np.array([[50.0, 0, 35], [0, 50.0, 35], [0, 0, 1]])
@@ -134,7 +134,7 @@ def _video(path, fps: float, frames: int) -> str:
 
 def test_video_frames_are_sampled(tmp_path):
     path = _video(tmp_path / "v.avi", fps=10.0, frames=30)
-    images, frames = load_images(path, fps=2.0, target=28)
+    images, frames = load_images(path, fps=2.0, size=28)
     assert len(frames) == 6 and frames[1].name == "v_000005.png"  # every 5th frame of a 10 fps video
     (tmp_path / "bad.mp4").write_bytes(b"\0" * 100)
     with pytest.raises(InputError, match="bad.mp4: not a readable video"):
@@ -147,7 +147,7 @@ def test_original_images_are_exported_for_trainers(tmp_path):
 
     path = _video(tmp_path / "v.avi", fps=10.0, frames=30)
     cv2.imwrite(str(tmp_path / "photo.png"), np.full((20, 30, 3), 77, np.uint8))
-    images, frames = load_images([path, str(tmp_path / "photo.png")], fps=2.0, target=28)
+    images, frames = load_images([path, str(tmp_path / "photo.png")], fps=2.0, size=28)
     write_original_images(str(tmp_path / "images"), frames, images)
     for f in frames[:-1]:
         frame = cv2.imread(str(tmp_path / "images" / f.name))
@@ -161,12 +161,12 @@ def test_video_is_sampled_by_timestamp(tmp_path):
     """fps=2 of a 5 fps video is 2 frames per second (the first of every half second), not every 2nd
     frame (2.5 per second); fps must be positive."""
     path = _video(tmp_path / "v.avi", fps=5.0, frames=10)
-    _, frames = load_images(path, fps=2.0, target=28)
+    _, frames = load_images(path, fps=2.0, size=28)
     assert [f.name for f in frames] == [f"v_{i:06d}.png" for i in (0, 3, 5, 8)]
-    assert len(load_images(path, fps=30.0, target=28)[1]) == 10  # faster than the video: every frame
+    assert len(load_images(path, fps=30.0, size=28)[1]) == 10  # faster than the video: every frame
     for bad in (0, -1.0, float("nan")):
         with pytest.raises(ValueError, match="fps must be a positive number"):
-            load_images(path, fps=bad, target=28)
+            load_images(path, fps=bad, size=28)
 
 
 def test_same_file_names_from_two_folders_stay_apart(tmp_path):
@@ -176,7 +176,7 @@ def test_same_file_names_from_two_folders_stay_apart(tmp_path):
             cv2.imwrite(str(tmp_path / scene / "images" / f"img{i}.jpg"), _rgb(30, 40))
     cv2.imwrite(str(tmp_path / "solo.jpg"), _rgb(30, 40))
     paths = [str(tmp_path / s / "images") for s in ("llff_fern", "llff_flower")] + [str(tmp_path / "solo.jpg")] * 2
-    _, frames = load_images(paths, target=28)
+    _, frames = load_images(paths, size=28)
     assert [f.name for f in frames] == ["llff_fern_images_img0.jpg", "llff_fern_images_img1.jpg",
                                         "llff_flower_images_img0.jpg", "llff_flower_images_img1.jpg",
                                         "solo.jpg", "solo_2.jpg"]

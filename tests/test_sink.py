@@ -42,8 +42,8 @@ def test_load_images_to_disk_equals_load_images(tmp_path):
     rng = np.random.default_rng(1)
     for i, (w, h) in enumerate([(160, 120), (120, 160), (140, 140)]):  # mixed sizes: padded as `stack` does
         cv2.imwrite(str(tmp_path / f"img{i}.png"), (rng.uniform(size=(h, w, 3)) * 255).astype(np.uint8))
-    ref, ref_frames = load_images(str(tmp_path), target=70)
-    disk, frames = load_images_to(str(tmp_path), str(tmp_path / "images.npy"), target=70)
+    ref, ref_frames = load_images(str(tmp_path), size=70)
+    disk, frames = load_images_to(str(tmp_path), str(tmp_path / "images.npy"), size=70)
     assert np.array_equal(np.asarray(disk), ref) and frames == ref_frames
     assert not os.path.exists(str(tmp_path / "images.npy.parts"))
 

@@ -23,6 +23,7 @@ _EXPORTS = {
     "ExecOptions": ".config.options",
     "gather": ".parallel", "make_mesh": ".parallel",
     "Reconstruction": ".reconstruction", "reconstruct": ".reconstruction",
+    "load_images": ".data.preprocess",
 }
 __all__ = sorted(_EXPORTS)
 

@@ -34,10 +34,12 @@ def _add_model_args(p, fits: bool = True):
     p.add_argument("--model", choices=["vggt", "vggt3", "auto"], default="auto",
                    help="the kind of model the checkpoint must be (default: whatever it is)")
     p.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32")
-    p.add_argument("--mode", choices=["crop", "pad"], default="crop", help="official preprocessing mode")
+    p.add_argument("--mode", choices=["crop", "pad", "square"], default="crop",
+                   help="official preprocessing: crop (width --size, rows beyond it cut), pad (long side --size, "
+                        "white to a square) or square (black to a square, then resized)")
     p.add_argument("--fps", type=float, default=1.0, help="frames per second sampled from videos")
-    p.add_argument("--size", type=int, default=None, help="model-input width (crop) or long side (pad), a "
-                                                         "multiple of 14 (default: the model's own image "
+    p.add_argument("--size", type=int, default=None, help="model-input width (crop) or long side (pad, square), "
+                                                         "a multiple of 14 (default: the model's own image "
                                                          "size, 518 for the official models)")
 
 
@@ -215,7 +217,7 @@ def cmd_localize(args) -> int:
     if model.config.to_dict()["aggregator"] != scene.config["aggregator"] or not model.config.is_ttt:
         raise UsageError(f"{path}: the scene was made by a different model than {args.checkpoint or 'the demo'}")
     _size(args.size), _fps(args.fps)
-    images, frames = load_images(args.images, mode=args.mode, fps=args.fps, target=args.size)
+    images, frames = load_images(args.images, mode=args.mode, size=args.size, fps=args.fps)
     if tuple(images.shape[-2:]) != tuple(scene.image_size):
         raise UsageError(f"query images preprocess to {images.shape[-2]}×{images.shape[-1]} but the scene was "
                          f"mapped at {scene.image_size[0]}×{scene.image_size[1]}; use images of the same aspect "

@@ -1,4 +1,4 @@
-"""Image and video loading with OpenCV, and the official VGGT preprocessing (crop / pad to 518).
+"""Image loading with Pillow (as the official VGGT loader decodes them), video frames with OpenCV.
 
 Every loader error is an `InputError` naming the file and what was expected. Preprocessing keeps,
 per image, the map from model-input pixels back to the original image, so exports (intrinsics,
@@ -14,6 +14,7 @@ import warnings
 
 import cv2
 import numpy as np
+from PIL import Image
 
 IMAGE_EXTS = (".jpg", ".jpeg", ".png", ".webp", ".tif", ".tiff", ".bmp")
 VIDEO_EXTS = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v")
@@ -54,7 +55,7 @@ def _what(head: bytes) -> str:
 
 def _check_complete(path: str):
     """The file is what its name says (magic bytes), and complete: JPEG and PNG carry an end marker that a
-    truncated file lacks (OpenCV would decode a part)."""
+    truncated file lacks (decoders may quietly decode a part)."""
     ext = os.path.splitext(path)[1].lower()
     with open(path, "rb") as f:
         head = f.read(16)
@@ -73,41 +74,93 @@ def _check_complete(path: str):
 
 def _to_unit(img: np.ndarray) -> np.ndarray:
     if img.dtype == np.uint8:
-        return img.astype(np.float32) / 255.0
+        return img.astype(np.float32) / np.float32(255.0)  # ToTensor's ÷ 255 in float32: k/255 exactly
     if img.dtype == np.uint16:
         return img.astype(np.float32) / 65535.0
     return np.clip(img.astype(np.float32), 0.0, 1.0)
 
 
-def _oriented_like(raw: np.ndarray, oriented_hw: tuple, reference: np.ndarray) -> np.ndarray:
-    """Apply to `raw` the EXIF transform OpenCV applied to `reference` (one of the 8 flips/rotations)."""
-    for k in range(4):
-        for flip in (False, True):
-            cand = np.rot90(raw[:, ::-1] if flip else raw, k)
-            if cand.shape[:2] == oriented_hw and np.array_equal(cand[..., :3], reference):
-                return np.ascontiguousarray(cand)
-    return raw
+def to_u8(img: np.ndarray) -> np.ndarray:
+    """uint8 RGB of an 8/16-bit or [0, 1] float image (the official resize works on 8-bit images)."""
+    if img.dtype == np.uint8:
+        return img
+    if img.dtype == np.uint16:
+        return ((img.astype(np.uint32) * 255 + 32767) // 65535).astype(np.uint8)  # round(v / 257)
+    return np.round(np.clip(np.asarray(img, np.float32), 0.0, 1.0) * 255.0).astype(np.uint8)
 
 
-def read_image(path: str) -> np.ndarray:
-    """RGB float32 [H, W, 3] in [0, 1]: EXIF orientation applied, 8/16-bit, gray -> RGB, alpha on white."""
+# EXIF orientation -> the Pillow transpose that shows the image upright (Pillow's own table)
+_ORIENT = {2: Image.Transpose.FLIP_LEFT_RIGHT, 3: Image.Transpose.ROTATE_180, 4: Image.Transpose.FLIP_TOP_BOTTOM,
+           5: Image.Transpose.TRANSPOSE, 6: Image.Transpose.ROTATE_270, 7: Image.Transpose.TRANSVERSE,
+           8: Image.Transpose.ROTATE_90}
+_HIGH_DEPTH = ("I;16", "I;16L", "I;16B", "I;16N", "I")  # 16-bit gray: Pillow's convert("RGB") would clip it to 255
+
+
+def _orientation(im: Image.Image) -> int:
+    try:
+        return int(im.getexif().get(0x0112, 1))
+    except Exception:  # a damaged EXIF block: shown as stored, as viewers do
+        return 1
+
+
+def needs_reorienting(path: str) -> bool:
+    """The file's EXIF orientation turns or flips it: its stored pixels are not what the model saw."""
+    with _open(path) as im:
+        return _orientation(im) in _ORIENT
+
+
+def _open(path: str) -> Image.Image:
+    """Pillow's lazy open, with our own size limit and one-line errors."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # MAX_SIDE is our limit
+            im = Image.open(path)
+    except Image.DecompressionBombError:
+        raise InputError(f"{path}: more than the {2 * Image.MAX_IMAGE_PIXELS} pixels Pillow decodes; expected a "
+                         "smaller image (resize it first)") from None
+    except (OSError, SyntaxError, ValueError):
+        raise InputError(f"{path}: not a readable image; expected one of {', '.join(IMAGE_EXTS)}") from None
+    w, h = im.size
+    if max(h, w) > MAX_SIDE:
+        im.close()
+        raise InputError(f"{path}: {w}×{h} pixels; expected at most {MAX_SIDE} pixels per side (resize it first)")
+    return im
+
+
+def _rgb(im: Image.Image) -> np.ndarray:
+    """[H, W, 3] of a decoded image as the official loader makes it: alpha composited on white, then
+    RGB (uint8); 16-bit gray stays 16-bit (uint16) and float images float."""
+    if im.mode in _HIGH_DEPTH or im.mode == "F":
+        g = np.asarray(im)
+        g = np.clip(g, 0, 65535).astype(np.uint16) if im.mode != "F" else np.clip(g, 0.0, 1.0).astype(np.float32)
+        return np.repeat(g[..., None], 3, axis=-1)
+    if im.mode in ("LA", "La", "PA", "RGBa") or (im.mode == "P" and "transparency" in im.info):
+        im = im.convert("RGBA")  # every kind of alpha is composited, not only RGBA's
+    if im.mode == "RGBA":
+        im = Image.alpha_composite(Image.new("RGBA", im.size, (255, 255, 255, 255)), im)
+    return np.asarray(im.convert("RGB"))
+
+
+def decode_image(path: str) -> np.ndarray:
+    """RGB [H, W, 3] as Pillow decodes it (uint8; uint16 / float32 for 16-bit gray / float files): EXIF
+    orientation applied, gray -> RGB, alpha on white. The official loader's decoding, bit for bit,
+    except that it ignores EXIF orientation (a phone's portrait photo would reach the model sideways)."""
     if not os.path.isfile(path):
         raise InputError(f"{path}: no such file; expected an image")
     _check_complete(path)
-    color = cv2.imread(path, cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH)  # applies the EXIF orientation
-    if color is None:
-        raise InputError(f"{path}: not a readable image; expected one of {', '.join(IMAGE_EXTS)}")
-    h, w = color.shape[:2]
-    if max(h, w) > MAX_SIDE:
-        raise InputError(f"{path}: {w}×{h} pixels; expected at most {MAX_SIDE} pixels per side (resize it first)")
-    raw = cv2.imread(path, cv2.IMREAD_UNCHANGED)
-    rgb = _to_unit(color[..., ::-1])
-    if raw is not None and raw.ndim == 3 and raw.shape[2] == 4:
-        raw = _oriented_like(raw, (h, w), color)
-        if raw.shape[:2] == (h, w):
-            alpha = _to_unit(raw[..., 3:4])
-            rgb = rgb * alpha + (1.0 - alpha)  # composite on white, as the official loader
-    return np.ascontiguousarray(rgb)
+    with _open(path) as im:
+        try:
+            im.load()
+        except (OSError, SyntaxError, ValueError):
+            raise InputError(f"{path}: not a readable image (decoding failed); expected a complete image") from None
+        orient = _orientation(im)
+        out = _rgb(im.transpose(_ORIENT[orient]) if orient in _ORIENT else im)
+    return np.ascontiguousarray(out)
+
+
+def read_image(path: str) -> np.ndarray:
+    """RGB float32 [H, W, 3] in [0, 1] of `decode_image` (uint8 values: k/255 exactly)."""
+    return _to_unit(decode_image(path))
 
 
 def list_inputs(paths) -> tuple[list[str], list[str]]:
@@ -149,28 +202,35 @@ def list_inputs(paths) -> tuple[list[str], list[str]]:
 
 
 def read_video(path: str, fps: float = 1.0) -> list[tuple[str, np.ndarray]]:
-    """Frames sampled at `fps` frames per second of video time: [(name, RGB float32)].
+    """Frames sampled at `fps` frames per second of video time: [(name, RGB float32)] (`video_frames`)."""
+    return [(name, _to_unit(rgb)) for name, rgb in video_frames(path, fps)]
+
+
+def video_frames(path: str, fps: float = 1.0):
+    """Yields (name, RGB uint8 [H, W, 3]) of the frames sampled at `fps` frames per second of video time.
 
     By timestamp: the first frame of every 1/fps interval, so a 5 fps video gives 2 frames per second
-    for fps=2 (not every 2nd or 3rd frame), and every frame when fps ≥ the video's rate."""
+    for fps=2 (not every 2nd or 3rd frame), and every frame when fps ≥ the video's rate. One frame is
+    held at a time."""
     if not (isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0):
         raise ValueError(f"fps must be a positive number of frames per second, got {fps!r}")
     cap = cv2.VideoCapture(path)
     if not cap.isOpened():
         raise InputError(f"{path}: not a readable video; expected a video OpenCV can decode")
     video_fps = cap.get(cv2.CAP_PROP_FPS) or 30.0
-    frames, i, last = [], 0, -1
+    i, last = 0, -1
     stem = os.path.splitext(os.path.basename(path))[0]
-    while True:
-        ok, bgr = cap.read()
-        if not ok:
-            break
-        bucket = math.floor(i / video_fps * fps + 1e-9)  # the 1/fps interval frame i's timestamp falls in
-        if bucket > last:
-            frames.append((f"{stem}_{i:06d}.png", _to_unit(bgr[..., ::-1].copy())))
-            last = bucket
-        i += 1
-    cap.release()
-    if not frames:
+    try:
+        while True:
+            ok, bgr = cap.read()
+            if not ok:
+                break
+            bucket = math.floor(i / video_fps * fps + 1e-9)  # the 1/fps interval frame i's timestamp falls in
+            if bucket > last:
+                yield f"{stem}_{i:06d}.png", np.ascontiguousarray(bgr[..., ::-1])
+                last = bucket
+            i += 1
+    finally:
+        cap.release()
+    if last < 0:
         raise InputError(f"{path}: no frames could be decoded; expected a non-empty video")
-    return frames

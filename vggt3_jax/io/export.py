@@ -11,7 +11,7 @@ import os
 import cv2
 import numpy as np
 
-from vggt3_jax.data.images import VIDEO_EXTS, InputError, read_image
+from vggt3_jax.data.images import VIDEO_EXTS, InputError, needs_reorienting, read_image
 from vggt3_jax.io.atomic import replaced_dir, staged_dir, write_json  # noqa: F401  (the exports' writers)
 
 staged_output = staged_dir  # the folder writer of every export
@@ -149,7 +149,7 @@ def write_original_images(folder: str, frames, model_images) -> None:
             _write_rgb(dst, np.moveaxis(np.asarray(model_images[i]), 0, -1))
         elif m and f.source.lower().endswith(VIDEO_EXTS):
             videos.setdefault(f.source, {})[int(m.group(1))] = dst
-        elif cv2.imread(f.source, cv2.IMREAD_UNCHANGED).shape[:2] != tuple(f.orig_hw):  # EXIF-rotated
+        elif needs_reorienting(f.source):  # EXIF turns or flips it (a 180° turn keeps its size)
             _write_rgb(dst, read_image(f.source))
         else:
             try:

@@ -273,10 +273,10 @@ def reconstruct(model, images, options: ExecOptions | None = None, *, mode: str 
                 overwrite: bool = False, **exec_kw) -> Reconstruction:
     """Reconstruct a folder, a list of paths (images or videos) or an array [S,3,H,W] in [0, 1].
 
-    Paths are loaded and preprocessed as the official demos do (`mode` crop|pad at width/long side
-    `size`, default the model's own image size: 518 for the official models); TTT models also return
-    the fitted localization Scene (`rec.scene`), streamed or not. options / exec_kw: how to run
-    (`vggt3_jax.ExecOptions`: ttt_steps, mesh, stream_chunk, ...).
+    Paths are loaded and preprocessed as the official demos do, bit for bit (`vggt3_jax.load_images`:
+    `mode` crop|pad|square at width/long side `size`, default the model's own image size: 518 for the
+    official models); TTT models also return the fitted localization Scene (`rec.scene`), streamed or
+    not. options / exec_kw: how to run (`vggt3_jax.ExecOptions`: ttt_steps, mesh, stream_chunk, ...).
 
     output_dir (out of core): the images and every per-view output go to `output_dir/predictions/`
     as they are produced (layout: `vggt3_jax.io.sink`) and the returned Reconstruction reads them from
@@ -365,8 +365,8 @@ def load_inputs(images, *, mode: str, fps: float, size: int, progress: bool, to:
     """
     if _is_paths(images):
         if to is None:
-            return load_images(images, mode=mode, fps=fps, target=size, progress=progress)
-        return load_images_to(images, to, mode=mode, fps=fps, target=size, progress=progress)
+            return load_images(images, mode=mode, size=size, fps=fps, progress=progress)
+        return load_images_to(images, to, mode=mode, size=size, fps=fps, progress=progress)
     arr = np.asarray(images, np.float32)
     arr = arr[0] if arr.ndim == 5 else arr
     if to is None:
