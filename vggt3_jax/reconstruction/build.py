@@ -1,0 +1,139 @@
+"""`reconstruct`: images in, a Reconstruction out, in memory or out of core through one path."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from vggt3_jax import parallel, runtime
+from vggt3_jax.config.options import ExecOptions
+from vggt3_jax.data.images import Frame
+from vggt3_jax.data.preprocess import load_images, load_images_to
+from vggt3_jax.io import store
+from vggt3_jax.io.atomic import replaced_dir
+from vggt3_jax.io.export import check_writable
+from vggt3_jax.io.sink import DiskSink, open_predictions, write_frames
+from vggt3_jax.ops.geometry import pose_encoding_to_extri_intri, unproject_depth_map_to_point_map
+from vggt3_jax.reconstruction.core import Reconstruction, check_finite
+from vggt3_jax.runtime.localization import Scene
+from vggt3_jax.runtime.sinks import MemorySink
+
+
+def _as_frames(images: np.ndarray) -> list:
+    s, _, h, w = images.shape
+    return [Frame(f"view_{i:04d}.png", "<array>", (h, w), (0.0, 0.0), (1.0, 1.0)) for i in range(s)]
+
+
+def reconstruct(model, images, options: ExecOptions | None = None, *, mode: str = "crop", fps: float = 1.0,
+                size: int | None = None, progress: bool = False, output_dir: str | None = None,
+                overwrite: bool = False, **exec_kw) -> Reconstruction:
+    """Reconstruct a folder, a list of paths (images or videos) or an array [S,3,H,W] in [0, 1].
+
+    Paths are loaded and preprocessed as the official demos do, bit for bit (`vggt3_jax.load_images`:
+    `mode` crop|pad|square at width/long side `size`, default the model's own image size: 518 for the
+    official models); TTT models also return the fitted localization Scene (`rec.scene`), streamed or
+    not. options / exec_kw: how to run (`vggt3_jax.ExecOptions`: ttt_steps, mesh, stream_chunk, ...).
+
+    output_dir (out of core): the images and every per-view output go to `output_dir/predictions/`
+    as they are produced (layout: `vggt3_jax.io.sink`) and the returned Reconstruction reads them from
+    there a view at a time; with stream_chunk, host memory no longer grows with the number of views.
+    `rec.save(output_dir)` then adds the other exports to the same folder. A non-empty output_dir is
+    refused unless overwrite; the folder appears only once the run is complete.
+    """
+    opts = ExecOptions.build(options, **exec_kw)
+    size = size or model.config.dino.img_size
+    if output_dir is None:
+        arr, frames = load_inputs(images, mode=mode, fps=fps, size=size, progress=progress)
+        sink = MemorySink()
+        scene = _run_into(model, arr, opts, sink)
+        return Reconstruction({k: np.asarray(v)[0] for k, v in sink.arrays().items()}, frames, scene)
+    check_writable(output_dir, overwrite)
+    with replaced_dir(output_dir, overwrite=True) as tmp:
+        folder = os.path.join(tmp, "predictions")
+        os.makedirs(folder)
+        disk, frames = load_inputs(images, mode=mode, fps=fps, size=size, progress=progress,
+                                   to=os.path.join(folder, "images.npy"), patch=model.config.patch_size)
+        sink = DiskSink(folder, len(frames))
+        try:
+            scene = _run_into(model, store.PaddedViews(disk, len(disk)), opts, sink)
+        finally:
+            sink.close()
+        write_frames(folder, frames)
+        if scene is not None:
+            scene.save(os.path.join(tmp, "scene.npz"))
+    pred = os.path.join(os.path.abspath(output_dir), "predictions")
+    return Reconstruction(open_predictions(pred), frames, scene, folder=pred)
+
+
+def _run_into(model, images, opts: ExecOptions, sink):
+    """One run (map for TTT models: predictions and the scene at once) with every per-view output, the
+    images and the cameras' geometry in `sink`, each block checked finite -> the Scene or None."""
+    mode = "map" if model.config.is_ttt else "predict"
+    preds, extras = runtime.run(model, mode, images, opts, sink=_Finite(sink))
+    pose = parallel.gather(preds["pose_enc"])
+    check_finite({"pose_enc": pose})
+    if not isinstance(images, runtime.ViewSource):  # on disk, the images are already there
+        sink.put("images", 0, np.asarray(preds["images"]))
+    _geometry(sink, pose, preds["images"].shape[-2:])
+    return Scene.from_run(model, preds, extras) if mode == "map" else None
+
+
+def _geometry(sink, pose_enc, hw) -> None:
+    """extrinsic, intrinsic and world_points_from_depth (as `with_geometry`), a block of views at a time."""
+    ext, K = (np.asarray(a) for a in pose_encoding_to_extri_intri(pose_enc, hw))
+    for k, v in (("pose_enc", pose_enc), ("extrinsic", ext), ("intrinsic", K)):
+        sink.put(k, 0, v)
+    depth = sink.arrays().get("depth")
+    if depth is None:
+        return
+    depth = depth if store.is_lazy(depth) else depth[0]
+    for a in range(0, len(depth), store.ROWS_PER_READ):
+        block = store.views(depth, a, a + store.ROWS_PER_READ)
+        e = a + len(block)
+        sink.put("world_points_from_depth", a,
+                 np.asarray(unproject_depth_map_to_point_map(block, ext[0, a:e], K[0, a:e]))[None])
+
+
+class _Finite:
+    """A sink that refuses blocks with NaN/Inf (a damaged checkpoint or input) before they are kept."""
+
+    def __init__(self, sink):
+        self.sink, self.scratch = sink, sink.scratch
+
+    def put(self, key: str, start: int, block) -> None:
+        block = np.asarray(block)
+        if np.issubdtype(block.dtype, np.floating) and not np.isfinite(block).all():
+            raise ValueError(f"the model's predictions are not finite ({key}: {block.size - np.isfinite(block).sum()}"
+                             f" NaN/Inf values in views {start}..{start + block.shape[1] - 1}); the checkpoint or "
+                             "the input is broken, nothing was written")
+        self.sink.put(key, start, block)
+
+    def arrays(self) -> dict:
+        return self.sink.arrays()
+
+
+def load_inputs(images, *, mode: str, fps: float, size: int, progress: bool, to: str | None = None,
+                patch: int = 14):
+    """(images [S, 3, H, W], frames) from paths (loaded as the demos do) or an array ([1,] S, 3, H, W).
+
+    to: a DiskArray file path; the images are written there (one at a time for paths, host memory
+    then holds one image) and the DiskArray is returned in place of the array.
+    """
+    if _is_paths(images):
+        if to is None:
+            return load_images(images, mode=mode, size=size, fps=fps, progress=progress)
+        return load_images_to(images, to, mode=mode, size=size, fps=fps, progress=progress)
+    arr = np.asarray(images, np.float32)
+    arr = arr[0] if arr.ndim == 5 else arr
+    if to is None:
+        return arr, _as_frames(arr)
+    runtime.validate_images(arr, patch)  # before anything is written
+    disk = store.DiskArray.create(to, arr.shape, np.float32)
+    disk.write(0, arr)
+    return disk, _as_frames(arr)
+
+
+def _is_paths(images) -> bool:
+    return isinstance(images, (str, os.PathLike)) or (isinstance(images, (list, tuple)) and bool(images)
+                                                       and isinstance(images[0], (str, os.PathLike)))
