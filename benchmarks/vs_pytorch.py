@@ -62,7 +62,8 @@ def build_pair(VGGT, seed: int, tmp: str):
     official = VGGT(enable_track=False).eval()
     path = os.path.join(tmp, "weights.safetensors")
     safetensors.torch.save_file({k: v.contiguous() for k, v in official.state_dict().items()}, path)
-    port = vggt3_jax.load_model(path, config="vggt_1b", progress=False)
+    # the official model is built without its track head (enable_track=False); the preset has one
+    port = vggt3_jax.load_model(path, config=vggt3_jax.preset("vggt_1b").replace(track_head=None), progress=False)
     os.remove(path)
     return official, port
 
