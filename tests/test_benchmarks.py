@@ -21,11 +21,30 @@ def test_gpu_benchmark_smoke_runs_on_cpu(capsys):
     assert names == {"tiny_ttt", "tiny_ttt stream", "tiny"}, out
 
 
-def test_vs_pytorch_says_why_it_skips(capsys, tmp_path):
+def test_vs_pytorch_finds_the_official_code_or_names_what_is_missing(capsys, tmp_path, monkeypatch):
+    """Without PyTorch, or without the official source, one line says which (and where it looked) and
+    nothing runs; with both, the official VGGT class is the one under --official."""
+    import types
+
     import vs_pytorch
 
+    monkeypatch.setitem(sys.modules, "torch", None)  # an import of torch fails, installed or not
     vs_pytorch.main(["--official", str(tmp_path)])
-    assert capsys.readouterr().out.startswith("skipped: ")
+    assert capsys.readouterr().out.strip() == "skipped: PyTorch is not installed (pip install torch)"
+    monkeypatch.setitem(sys.modules, "torch", types.ModuleType("torch"))
+    vs_pytorch.main(["--official", str(tmp_path)])
+    out = capsys.readouterr().out.strip()
+    assert out.startswith("skipped: ") and f"{tmp_path}/vggt" in out and out.count("\n") == 0, out
+    models = tmp_path / "vggt" / "models"
+    models.mkdir(parents=True)
+    for d in (tmp_path / "vggt", models):
+        (d / "__init__.py").write_text("")
+    (models / "vggt.py").write_text("class VGGT:\n    ORIGIN = __file__\n")
+    for name in [m for m in sys.modules if m == "vggt" or m.startswith("vggt.")]:
+        monkeypatch.delitem(sys.modules, name)
+    monkeypatch.setattr(sys, "path", list(sys.path))
+    cls, why = vs_pytorch._official(str(tmp_path))
+    assert why is None and cls.ORIGIN == str(models / "vggt.py")
 
 
 @pytest.mark.slow

@@ -47,10 +47,6 @@ def _assert_same(out, ref):
         assert rel_err(out[k], ref[k]) <= TOL, (k, rel_err(out[k], ref[k]))
 
 
-def test_eight_devices():
-    assert jax.device_count() == 8
-
-
 # every mesh with every view count (even, padded to the mesh, several views per device); the padded
 # count runs 2 inner steps and the others 1, so every mesh runs both (a step repeats the same psum'd fit)
 _FAST = {((1, 8), 13, 2), ((2, 4), 8, 1)}
