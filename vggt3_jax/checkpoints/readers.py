@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
 
 import numpy as np
 
@@ -47,6 +48,10 @@ def _read_torch(path: str) -> StateDict:
     if is_torch_zip(path):
         refs = read_torch_zip(path)
         return StateDict(path, {k: r.shape for k, r in refs.items()}, lambda k: refs[k].numpy())
+    kind = torch_file_kind(path)
+    if kind != "legacy":
+        raise ValueError(f"{path}: not a readable PyTorch checkpoint ({kind}); expected a torch.save file "
+                         "(a zip archive, or the legacy pickle format)")
     try:  # legacy (pre-1.6) pickle format: only torch itself can read it
         import torch
     except ImportError:
@@ -56,6 +61,22 @@ def _read_torch(path: str) -> StateDict:
     sd = sd.get("state_dict", sd) if isinstance(sd, dict) else sd
     return StateDict(path, {k: tuple(v.shape) for k, v in sd.items()}, lambda k: sd[k].float().numpy()
                      if sd[k].dtype == torch.bfloat16 else sd[k].numpy())
+
+
+_LEGACY_MAGIC = 0x1950A86A20F9469CFC6C  # the first object of a legacy torch.save file (torch/serialization.py)
+
+
+def torch_file_kind(path: str) -> str:
+    """'legacy' for a pre-1.6 torch.save pickle (it opens with a pickled magic number), else what the
+    first bytes say the file is."""
+    with open(path, "rb") as f:
+        head = f.read(15)
+    if head.startswith(b"PK"):
+        return "a damaged or truncated zip archive"
+    if head.startswith(b"\x80\x02\x8a\x0a") and head[14:15] == b"." and pickle.loads(head) == _LEGACY_MAGIC:
+        return "legacy"
+    return "a pickle, but not torch.save's legacy format" if head.startswith(b"\x80") else \
+        "neither a zip archive nor a pickle"
 
 
 def weights_in_folder(folder: str) -> str:

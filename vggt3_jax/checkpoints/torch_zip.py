@@ -3,6 +3,11 @@
 A restricted unpickler: it resolves only the handful of globals a tensor state dict needs, so
 loading never runs arbitrary code (as `torch.load(weights_only=True)`), and it needs no torch.
 Tensors stay lazy until `.numpy()`; each storage is read from the zip when first needed.
+
+Nothing in the file is trusted: every record is checked against its storage (dtype, size, the elements
+it reaches), a tensor record cannot be rewritten after it is built (pickle BUILD is refused), and a
+storage is read, and decompressed, only as far as its tensors reach, with the bytes actually read
+checked against that length. A damaged archive is a ValueError naming the file.
 """
 
 from __future__ import annotations
@@ -10,6 +15,7 @@ from __future__ import annotations
 import collections
 import pickle
 import zipfile
+import zlib
 
 import numpy as np
 
@@ -34,6 +40,16 @@ class TensorRef:
         self.archive, self.key, self.dtype = archive, key, dtype
         self.offset, self.shape, self.stride = offset, tuple(shape), tuple(stride)
 
+    def __setstate__(self, state):  # pickle's BUILD: a crafted file could rewrite a checked record
+        raise pickle.UnpicklingError("a tensor record carries extra state (pickle BUILD); a plain tensor "
+                                     "state dict has none")
+
+    def extent(self) -> int:
+        """Elements of the storage this tensor reaches (its last element + 1; 0 when empty)."""
+        if 0 in self.shape:
+            return 0
+        return self.offset + sum((n - 1) * st for n, st in zip(self.shape, self.stride)) + 1
+
     def validate(self, name: str):
         """Refuse records that would read outside their storage (or a storage of the wrong size)."""
         where = f"{self.archive.path}: tensor {name!r}"
@@ -45,18 +61,20 @@ class TensorRef:
             raise ValueError(f"{where}: negative offset, shape or stride (offset {self.offset}, shape {self.shape}, "
                              f"stride {self.stride})")
         numel, nbytes = self.archive.storage_numel(self.key), self.archive.storage_nbytes(self.key)
+        if self.dtype != self.archive.storage_dtype(self.key):
+            raise ValueError(f"{where}: its dtype {self.dtype} is not its storage {self.key}'s "
+                             f"{self.archive.storage_dtype(self.key)}")
         if nbytes != numel * self.archive.itemsize(self.key):
             raise ValueError(f"{where}: storage {self.key} holds {nbytes} bytes, not the {numel} elements its record "
                              "declares")
-        if 0 in self.shape:
-            return
-        last = self.offset + sum((n - 1) * st for n, st in zip(self.shape, self.stride))
-        if last >= numel:
-            raise ValueError(f"{where}: reaches element {last} of a storage of {numel} (offset {self.offset}, "
-                             f"shape {self.shape}, stride {self.stride})")
+        if self.extent() > numel:
+            raise ValueError(f"{where}: reaches element {self.extent() - 1} of a storage of {numel} (offset "
+                             f"{self.offset}, shape {self.shape}, stride {self.stride})")
 
     def numpy(self) -> np.ndarray:
-        flat = self.archive.storage(self.key, self.dtype)
+        flat = self.archive.storage(self.key)
+        if len(flat) < self.extent():  # the reads are bounded and checked; this guards the strides below
+            raise ValueError(f"{self.archive.path}: storage {self.key} is shorter than its tensors")
         item = flat.dtype.itemsize
         view = np.lib.stride_tricks.as_strided(flat[self.offset:], self.shape, [s * item for s in self.stride])
         return np.array(view)  # a contiguous copy, independent of the storage buffer
@@ -96,34 +114,55 @@ class _Unpickler(pickle.Unpickler):
                 and isinstance(pid[1], _StorageType) and isinstance(pid[4], int) and pid[4] >= 0):
             raise pickle.UnpicklingError(f"{self.archive.path}: unsupported persistent id {pid!r}")
         _, storage_type, key, _, numel = pid
-        self.archive.declare(str(key), numel, storage_type.itemsize)
+        if not isinstance(key, (str, int)) or isinstance(key, bool):
+            raise pickle.UnpicklingError(f"{self.archive.path}: storage key {key!r} is not a name")
+        self.archive.declare(str(key), numel, storage_type)
         return (self.archive, str(key), storage_type.dtype)
 
 
 class TorchZip:
     def __init__(self, path: str):
         self.path = path
-        self.zip = zipfile.ZipFile(path)
+        try:
+            self.zip = zipfile.ZipFile(path)
+        except (zipfile.BadZipFile, OSError, ValueError) as e:
+            raise ValueError(f"{path}: not a readable zip archive ({e})") from None
         names = self.zip.namelist()
         pkl = [n for n in names if n.endswith("/data.pkl") or n == "data.pkl"]
         if not pkl:
             raise ValueError(f"{path}: not a PyTorch zip checkpoint (no data.pkl inside)")
         self.prefix = pkl[0][: -len("data.pkl")]
-        order = self.zip.read(self.prefix + "byteorder").decode() if self.prefix + "byteorder" in names else "little"
-        if order != "little":
+        order = self._read(self.prefix + "byteorder", 16) if self.prefix + "byteorder" in names else b"little"
+        if order != b"little":
             raise ValueError(f"{path}: big-endian checkpoints are not supported")
         self._cache: dict[str, np.ndarray] = {}
-        self._declared: dict[str, tuple[int, int]] = {}  # key -> (numel, itemsize) from the records
+        self._declared: dict[str, tuple[int, str]] = {}  # key -> (numel, storage type) from the records
+        self._used: dict[str, int] = {}  # key -> elements its tensors reach (set by read_torch_zip)
 
-    def declare(self, key: str, numel: int, itemsize: int):
-        if self._declared.setdefault(key, (numel, itemsize)) != (numel, itemsize):
-            raise ValueError(f"{self.path}: storage {key} is declared with two different sizes")
+    def declare(self, key: str, numel: int, storage_type: _StorageType):
+        if self._declared.setdefault(key, (numel, storage_type.name)) != (numel, storage_type.name):
+            raise ValueError(f"{self.path}: storage {key} is declared twice, with different sizes or types")
 
     def storage_numel(self, key: str) -> int:
         return self._declared[key][0]
 
+    def storage_dtype(self, key: str):
+        return _STORAGE_DTYPES[self._declared[key][1]]
+
     def itemsize(self, key: str) -> int:
-        return self._declared[key][1]
+        return _StorageType(self._declared[key][1]).itemsize
+
+    def use(self, key: str, elements: int):
+        """Tensors reach `elements` of storage `key`: reads stop there."""
+        self._used[key] = max(self._used.get(key, 0), elements)
+
+    def _read(self, name: str, nbytes: int) -> bytes:
+        """At most nbytes of a member, decompressed only that far; a damaged member is a ValueError."""
+        try:
+            with self.zip.open(name) as fh:
+                return fh.read(nbytes)
+        except (zipfile.BadZipFile, zlib.error, OSError, EOFError, ValueError, NotImplementedError) as e:
+            raise ValueError(f"{self.path}: {name} cannot be read ({e})") from None
 
     def storage_nbytes(self, key: str) -> int:
         try:
@@ -131,9 +170,14 @@ class TorchZip:
         except KeyError:
             raise ValueError(f"{self.path}: storage {key} is missing from the archive") from None
 
-    def storage(self, key: str, dtype) -> np.ndarray:
+    def storage(self, key: str) -> np.ndarray:
+        """The first `use`d elements of a storage (bf16 widened to float32 exactly)."""
         if key not in self._cache:
-            raw = self.zip.read(f"{self.prefix}data/{key}")
+            dtype, need = self.storage_dtype(key), self._used.get(key, 0) * self.itemsize(key)
+            raw = self._read(f"{self.prefix}data/{key}", need)
+            if len(raw) != need:
+                raise ValueError(f"{self.path}: storage {key} is truncated: {len(raw)} of the {need} bytes its "
+                                 "tensors reach")
             if dtype == "bfloat16":  # widen to float32 exactly: bf16 is the top half of an fp32
                 arr = (np.frombuffer(raw, np.uint16).astype(np.uint32) << 16).view(np.float32)
             else:
@@ -142,11 +186,12 @@ class TorchZip:
         return self._cache[key]
 
     def load(self) -> dict:
-        with self.zip.open(self.prefix + "data.pkl") as fh:
-            try:
+        try:
+            with self.zip.open(self.prefix + "data.pkl") as fh:
                 return _Unpickler(fh, self).load()
-            except (pickle.UnpicklingError, EOFError, TypeError, AttributeError, IndexError) as e:
-                raise ValueError(f"{self.path}: not a readable PyTorch state dict ({e})") from None
+        except (pickle.UnpicklingError, EOFError, TypeError, AttributeError, IndexError, KeyError, ValueError,
+                OSError, zipfile.BadZipFile, zlib.error, RecursionError, MemoryError) as e:
+            raise ValueError(f"{self.path}: not a readable PyTorch state dict ({e})") from None
 
 
 def is_torch_zip(path: str) -> bool:
@@ -155,12 +200,19 @@ def is_torch_zip(path: str) -> bool:
 
 def read_torch_zip(path: str) -> dict:
     """{key: TensorRef} of a zip-format .pt state dict (a top-level 'state_dict'/'model' wrapper is unwrapped)."""
-    obj = TorchZip(path).load()
+    archive = TorchZip(path)
+    obj = archive.load()
     for wrapper in ("state_dict", "model"):
         if isinstance(obj, dict) and wrapper in obj and isinstance(obj[wrapper], dict):
             obj = obj[wrapper]
     if not isinstance(obj, dict) or not all(isinstance(v, TensorRef) for v in obj.values()):
         raise ValueError(f"{path}: expected a dict of tensors (a state dict)")
+    bad = [k for k in obj if not isinstance(k, str)]
+    if bad:
+        raise ValueError(f"{path}: tensor names must be strings, got {bad[0]!r} ({type(bad[0]).__name__})")
     for name, ref in obj.items():
+        if ref.archive is not archive:
+            raise ValueError(f"{path}: tensor {name!r} refers to another archive")
         ref.validate(name)
+        archive.use(ref.key, ref.extent())
     return dict(obj)
