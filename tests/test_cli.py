@@ -189,8 +189,9 @@ def test_bundle_adjustment_and_known_intrinsics(tmp_path, capsys):
     example = os.path.join(ROOT, "vggt3_jax", "demo", "example")
     out = tmp_path / "ba"
     assert cli.main([example, "--checkpoint", "demo", "--ba", "--focal-px", "61.5", "--output", str(out)]) == 0
-    text = capsys.readouterr().out
-    assert "bundle adjustment: " in text
+    cap = capsys.readouterr()
+    assert "bundle adjustment: " in cap.out and "bundle adjustment took " in cap.out
+    assert "matching: " in cap.err and "pair/s]" in cap.err  # the progress bar over the matched view pairs
     report = json.loads((out / "bundle_adjustment.json").read_text())
     assert set(report) >= {"refined", "dropped", "inliers", "tracks", "reproj_before_px", "reproj_after_px"}
     assert len(report["refined"]) + len(report["dropped"]) == 8

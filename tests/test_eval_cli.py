@@ -2,6 +2,7 @@
 
 import json
 
+import jax
 import numpy as np
 import pytest
 from util import assemble_weights
@@ -20,6 +21,9 @@ def test_eval_runs_every_protocol(scenes, tmp_path, capsys):
     ckpt = assemble_weights("vggt3_tiny", str(tmp_path / "w.safetensors"))
     out = tmp_path / "res"
     assert cli.main(["run", *scenes, "--checkpoint", ckpt, "--output", str(out)]) == 0
+    cap = capsys.readouterr()
+    assert "scenes: " in cap.err and cap.out.splitlines()[-1].startswith("scored 2 scenes -> ")  # bar, summary
+    assert f"on {jax.default_backend()} ({jax.device_count()} × " in cap.out.splitlines()[-1]
     res = json.loads((out / "results.json").read_text())
     s = res["scenes"]["scene_0000"]
     assert s["views"] == 10

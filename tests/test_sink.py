@@ -106,7 +106,9 @@ def test_cli_out_of_core(tmp_path, capsys):
     out = tmp_path / "out"
     assert cli.main([EXAMPLE, "--checkpoint", "demo", "--out-of-core", "--stream-chunk", "4",
                      "--output", str(out)]) == 0
-    assert "reconstructed 8 views" in capsys.readouterr().out
+    cap = capsys.readouterr()
+    assert "reconstructed 8 views" in cap.out
+    assert "streaming 2 minibatches: " in cap.err and "dense heads: " in cap.err  # progress bars
     assert sorted(os.listdir(out / "predictions"))[:2] == ["depth.npy", "depth_conf.npy"]
     assert Reconstruction.open(str(out)).predictions["images"].shape == (8, 3, 70, 70)
     assert cli.main([EXAMPLE, "--checkpoint", "demo", "--out-of-core", "--ba", "--output", str(tmp_path / "b")]) == 2

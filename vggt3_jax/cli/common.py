@@ -1,4 +1,5 @@
-"""What the three command lines (infer.py, eval.py, train.py) share: run options and error handling.
+"""What the three command lines (infer.py, eval.py, train.py) share: run options and error handling
+(what they print and the compilation cache: vggt3_jax.cli.console).
 
 A user error (a bad path, image, checkpoint, argument or scene) ends with one line on stderr naming the
 culprit and what was expected and exit code 2; Ctrl-C ends with one line and exit code 130. Outputs
@@ -12,6 +13,7 @@ import signal
 import sys
 import warnings
 
+from vggt3_jax.cli import console
 from vggt3_jax.config.options import INFER_TTT_STEPS, TTT_STEP_CHOICES
 
 
@@ -34,6 +36,7 @@ def add_run_args(p, *, checkpoint_help: str, checkpoint_required: bool = False, 
     p.add_argument("--mesh", help="shard views over devices: V (views) or DxV (data×views), e.g. 8 or 1x8")
     p.add_argument("--stream-chunk", metavar="N|auto",
                    help="stream views through the device(s) N at a time; auto: as many as fit the free memory")
+    console.add_console_args(p)
 
 
 def parse_chunk(text: str | None):
@@ -61,7 +64,7 @@ def exec_options(args, **override):
     """The one ExecOptions of a command, from its parsed flags (each bad value named by its flag)."""
     from vggt3_jax.config.options import ExecOptions
 
-    kw = dict(mesh=parse_mesh(args.mesh), stream_chunk=parse_chunk(args.stream_chunk))
+    kw = dict(mesh=parse_mesh(args.mesh), stream_chunk=parse_chunk(args.stream_chunk), progress=console.progress())
     if hasattr(args, "ttt_steps"):
         kw["ttt_steps"] = parse_steps(args.ttt_steps)
     return ExecOptions(**(kw | override))
@@ -104,7 +107,7 @@ def run_command(fn, args, extra_errors: tuple = (), interrupted: str = "nothing 
     fmt = warnings.formatwarning
     warnings.formatwarning = lambda msg, *a, **k: f"warning: {msg}\n"  # one line, no source excerpt
     try:
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), console.session(args):
             warnings.filterwarnings("ignore", category=DeprecationWarning)
             code = fn(args)
             raise_if_interrupted()  # an interrupt some library swallowed still ends the run as one

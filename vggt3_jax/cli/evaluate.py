@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 
+from vggt3_jax.cli import console
 from vggt3_jax.cli.common import (
     UsageError,
     add_run_args,
@@ -61,17 +62,19 @@ def cmd_run(args) -> int:
 
     export.check_writable(args.output)
     opts = exec_options(args)
-    model = vggt3_jax.load_model(args.checkpoint, config=args.config, progress=True)
+    t0 = time.perf_counter()
+    model = vggt3_jax.load_model(args.checkpoint, config=args.config, progress=console.progress())
+    console.loaded(args.checkpoint, model, time.perf_counter() - t0)
     model = with_mixer(model, args.mixer, args.checkpoint)
     check_exec_options(opts, model)
     results = {}
-    for folder in args.scenes:
+    for folder in console.bar(args.scenes, desc="scenes", unit="scene"):
         t = time.time()
         name = os.path.basename(os.path.normpath(folder))
         results[name] = evaluate(model, load_scene(folder), opts, num_views=args.views)
-        print(f"{name}: " + ", ".join(f"{k}={v:.4g}" for k, v in _flat(results[name]).items()
-                                     if k.split(".")[-1] in ("ate", "mAA30", "abs_rel", "chamfer"))
-              + f" ({time.time() - t:.1f} s)")
+        console.say(f"{name}: " + ", ".join(f"{k}={v:.4g}" for k, v in _flat(results[name]).items()
+                                            if k.split(".")[-1] in ("ate", "mAA30", "abs_rel", "chamfer"))
+                    + f" ({time.time() - t:.1f} s)")
     summary = {"checkpoint": args.checkpoint, "model": model.config.name, "mixer": model.config.mixer.kind,
                "views": args.views, "scenes": results, "mean": overall(results)}
     with export.staged_output(args.output) as tmp:
@@ -81,7 +84,9 @@ def cmd_run(args) -> int:
                 f.write(markdown({name: r}))
         with open(os.path.join(tmp, "results.md"), "w") as f:
             f.write(markdown({**results, "**mean**": {k: v for k, v in summary["mean"].items()}}))
-    print(f"wrote {os.path.join(args.output, 'results.json')} and results.md")
+    console.final(f"scored {len(results)} scene{'s' if len(results) != 1 else ''} -> "
+                  f"{os.path.join(args.output, 'results.json')} and results.md, {time.perf_counter() - t0:.1f} s "
+                  f"on {console.device()}")
     return 0
 
 
@@ -107,7 +112,7 @@ def cmd_convert(args) -> int:
     else:
         scene = converters.from_dtu_idr(args.src)
     write_scene(args.out, scene)
-    print(f"wrote {len(scene.names)} views -> {args.out}")
+    console.final(f"wrote {len(scene.names)} views -> {args.out}")
     return 0
 
 
@@ -118,7 +123,7 @@ def cmd_synthetic(args) -> int:
     for i in range(args.scenes):
         write_scene(os.path.join(args.out, f"scene_{args.seed + i:04d}"),
                     make_scene(args.seed + i, args.views, (args.size, args.size)))
-    print(f"wrote {args.scenes} scenes -> {args.out}")
+    console.final(f"wrote {args.scenes} scenes -> {args.out}")
     return 0
 
 
@@ -143,12 +148,14 @@ def build_parser():
         c.add_argument(f"--{k}", type=float, default=v)
     c.add_argument("--depth-factor", type=float, default=5000.0)
     c.add_argument("--every", type=int, default=1, help="TUM, CO3D: keep every k-th frame")
+    console.add_console_args(c, cache=False)
     s = sub.add_parser("synthetic", help="procedural posed scenes with exact depth")
     s.add_argument("out")
     s.add_argument("--scenes", type=int, default=4)
     s.add_argument("--views", type=int, default=24)
     s.add_argument("--size", type=int, default=70)
     s.add_argument("--seed", type=int, default=0)
+    console.add_console_args(s, cache=False)
     return p
 
 

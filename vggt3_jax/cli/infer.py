@@ -10,10 +10,12 @@ import argparse
 import math
 import os
 import resource
+import shlex
 import sys
 import time
 
-from vggt3_jax.checkpoints.names import DEMO_DIR  # the bundled model/ and example/ (vggt3_jax/demo)
+from vggt3_jax.checkpoints.names import DEMO_DIR, DEMO_NAME  # the bundled model/ and example/ (vggt3_jax/demo)
+from vggt3_jax.cli import console
 from vggt3_jax.cli.common import (
     UsageError,
     add_run_args,
@@ -76,11 +78,13 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("output")
     c.add_argument("--config")
     c.add_argument("--overwrite", action="store_true")
+    console.add_console_args(c, cache=False)
     v = sub.add_parser("view", help="open a reconstruction in a viser web viewer")
     v.add_argument("folder")
     v.add_argument("--port", type=int, default=8080, help="port (the next free one if taken; the address is printed)")
     v.add_argument("--host", default="127.0.0.1", help="interface to listen on (0.0.0.0: reachable from other "
                                                        "machines, e.g. a remote GPU box; default: this machine only)")
+    console.add_console_args(v, cache=False)
     return parser
 
 
@@ -107,7 +111,9 @@ def load(args):
         if not os.path.isdir(ckpt):
             raise UsageError("no bundled demo model in this installation; pass --checkpoint (a VGGT or "
                              "VGG-T³ weights file, Hugging Face folder or id, or saved model; see the README)")
-    model = vggt3_jax.load_model(ckpt, config=args.config, dtype=args.dtype, progress=True)
+    t = time.perf_counter()
+    model = vggt3_jax.load_model(ckpt, config=args.config, dtype=args.dtype, progress=console.progress())
+    console.loaded("demo model" if _is_demo(args.checkpoint) else ckpt, model, time.perf_counter() - t)
     if args.size is None:  # every model runs at its own image size by default (518 for the official ones)
         args.size = model.config.dino.img_size
     kind = "vggt3" if model.config.is_ttt else "vggt"
@@ -116,8 +122,27 @@ def load(args):
     return with_mixer(model, args.mixer, ckpt)
 
 
+def _is_demo(checkpoint: str | None) -> bool:
+    """Whether --checkpoint means the bundled demo model (omitted, 'demo', or its folder by path)."""
+    if checkpoint is None or checkpoint == DEMO_NAME:
+        return True
+    model = os.path.join(DEMO_DIR, "model")
+    return os.path.exists(checkpoint) and os.path.realpath(checkpoint) == os.path.realpath(model)
+
+
+def _warn_demo(checkpoint: str | None, files: list[str]) -> None:
+    """The loud line when the toy demo model is pointed at anything but the bundled example."""
+    example = os.path.realpath(os.path.join(DEMO_DIR, "example")) + os.sep
+    if _is_demo(checkpoint) and not all((os.path.realpath(f) + os.sep).startswith(example) for f in files):
+        console.warn(console.DEMO_WARNING)
+
+
 def _peak_rss_gib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
+
+
+def _views(n: int) -> str:
+    return f"{n} view" + ("s" if n != 1 else "")
 
 
 def cmd_reconstruct(args) -> int:
@@ -140,25 +165,42 @@ def cmd_reconstruct(args) -> int:
     _check_camera_args(args)
     opts, _, _ = exec_options(args), _size(args.size), _fps(args.fps)
     files, _ = list_inputs(args.inputs)  # bad paths are reported before any model is loaded
-    t0 = time.time()
+    _warn_demo(args.checkpoint, files)
+    t0 = time.perf_counter()
     model = load(args)  # also settles --size
     check_exec_options(opts, model)
     if args.out_of_core and opts.stream_chunk is None and model.config.is_ttt:
         opts = opts.replace(stream_chunk="auto")
-    run = dict(mode=args.mode, fps=args.fps, size=args.size, progress=True)
+    run = dict(mode=args.mode, fps=args.fps, size=args.size)
     save = dict(conf_percentile=args.conf_percentile, source=args.points)
     if args.out_of_core:
         with export.replaced_dir(args.output, overwrite=True) as tmp:  # the whole folder appears at the end
-            rec = vggt3_jax.reconstruct(model, files, opts, output_dir=tmp, overwrite=True, **run)
-            summary = rec.save(tmp, **save)
+            rec = _run(vggt3_jax.reconstruct, model, files, opts, output_dir=tmp, overwrite=True, **run)
+            summary = _save(rec, tmp, args.output, **save)
         summary["out_dir"] = os.path.abspath(args.output)
     else:
-        rec = _cameras(vggt3_jax.reconstruct(model, files, opts, **run), args, model)
-        summary = rec.save(args.output, overwrite=args.overwrite, **save)
-    views = f"{summary['views']} view" + ("s" if summary["views"] != 1 else "")
-    print(f"reconstructed {views} -> {summary['out_dir']}: {summary['points']:,} points kept "
-          f"(conf ≥ p{args.conf_percentile:g}), {time.time() - t0:.1f} s, peak host memory {_peak_rss_gib():.2f} GiB")
+        rec = _cameras(_run(vggt3_jax.reconstruct, model, files, opts, **run), args, model)
+        summary = _save(rec, args.output, args.output, overwrite=args.overwrite, **save)
+    console.final(f"reconstructed {_views(summary['views'])} -> {summary['out_dir']}: {summary['points']:,} points "
+                  f"kept (conf ≥ p{args.conf_percentile:g}), {time.perf_counter() - t0:.1f} s on {console.device()}, "
+                  f"peak host memory {_peak_rss_gib():.2f} GiB; next: python infer.py view {shlex.quote(args.output)}")
     return 0
+
+
+def _run(fn, model, files, opts, **kw):
+    """fn(model, files, opts, **kw) -> its reconstruction, its compile + run time said."""
+    t = time.perf_counter()
+    with console.compiling() as c:
+        rec = fn(model, files, opts, **kw)
+    console.say(console.ran_line(_views(len(rec.frames)), time.perf_counter() - t, c))
+    return rec
+
+
+def _save(rec, folder: str, shown: str, **kw) -> dict:
+    t = time.perf_counter()
+    summary = rec.save(folder, **kw)
+    console.say(f"saved {_views(summary['views'])} -> {shown} in {time.perf_counter() - t:.1f} s")
+    return summary
 
 
 def _check_camera_args(args):
@@ -189,14 +231,16 @@ def _cameras(rec, args, model):
     K = _known_intrinsics(args, rec.frames)
     if args.ba:
         if len(rec.frames) < 2:
-            print("bundle adjustment needs at least 2 views: skipped")
+            console.say("bundle adjustment needs at least 2 views: skipped")
             return rec if K is None else rec.with_intrinsics(K)
-        rec = rec.refine(model, intrinsics=K)  # the track head's tracks where the model has one
+        t = time.perf_counter()
+        rec = rec.refine(model, intrinsics=K, progress=console.progress())  # the track head's tracks if it has one
         for line in rec.refine_report.lines():
-            print(line)
+            console.say(line)
+        console.say(f"bundle adjustment took {time.perf_counter() - t:.1f} s")
     elif K is not None:
         rec = rec.with_intrinsics(K)
-        print("known intrinsics replace the predicted ones (poses and depth are the model's; --ba refines the "
+        console.say("known intrinsics replace the predicted ones (poses and depth are the model's; --ba refines the "
               "poses for them)")
     return rec
 
@@ -211,7 +255,9 @@ def cmd_localize(args) -> int:
 
     path = os.path.join(args.scene, "scene.npz") if os.path.isdir(args.scene) else args.scene
     opts = exec_options(args)
+    t0 = time.perf_counter()
     scene = vggt3_jax.Scene.load(path)
+    _warn_demo(args.checkpoint, args.images)
     model = load(args)
     check_exec_options(opts, model)
     if model.config.to_dict()["aggregator"] != scene.config["aggregator"] or not model.config.is_ttt:
@@ -222,7 +268,10 @@ def cmd_localize(args) -> int:
         raise UsageError(f"query images preprocess to {images.shape[-2]}×{images.shape[-1]} but the scene was "
                          f"mapped at {scene.image_size[0]}×{scene.image_size[1]}; use images of the same aspect "
                          "ratio and --mode")
-    preds = vggt3_jax.with_geometry(dict(model.query(scene, images, opts)))
+    t = time.perf_counter()
+    with console.compiling() as c:
+        preds = vggt3_jax.with_geometry(dict(model.query(scene, images, opts)))
+    console.say(console.ran_line(_views(len(frames)), time.perf_counter() - t, c))
     check_finite({k: v for k, v in preds.items() if k != "pose_enc_list"})
     c2w = np.asarray(vggt3_jax.closed_form_inverse_se3(preds["extrinsic"]))[0]
     out_dir = args.output or os.path.dirname(os.path.abspath(path))
@@ -235,17 +284,19 @@ def cmd_localize(args) -> int:
                                                             "queries": poses})
     for p in poses:
         t = np.asarray(p["world_from_cam"])[:3, 3]
-        print(f"{p['name']}: camera centre ({t[0]: .4f}, {t[1]: .4f}, {t[2]: .4f})")
-    print(f"wrote {os.path.join(out_dir, 'poses.json')}")
+        console.say(f"{p['name']}: camera centre ({t[0]: .4f}, {t[1]: .4f}, {t[2]: .4f})")
+    queries = f"{len(poses)} image" + ("s" if len(poses) != 1 else "")
+    console.final(f"localized {queries} -> {os.path.join(out_dir, 'poses.json')}, {time.perf_counter() - t0:.1f} s "
+                  f"on {console.device()}")
     return 0
 
 
 def cmd_convert(args) -> int:
     import vggt3_jax
 
-    model = vggt3_jax.load_model(args.checkpoint, config=args.config, progress=True)
+    model = vggt3_jax.load_model(args.checkpoint, config=args.config, progress=console.progress())
     path = model.save(args.output, overwrite=args.overwrite)
-    print(f"saved {model.config.name} ({model.num_params():,} parameters) -> {path}")
+    console.final(f"saved {model.config.name} ({model.num_params():,} parameters) -> {path}")
     return 0
 
 

@@ -17,6 +17,7 @@ import argparse
 import os
 import sys
 
+from vggt3_jax.cli import console
 from vggt3_jax.cli.common import UsageError, run_command
 
 
@@ -140,6 +141,7 @@ def build_parser():
     p.add_argument("--eval-views", type=int, default=None, help="first N views of each held-out scene")
     p.add_argument("--tensorboard", action="store_true",
                    help="also write TensorBoard event files to WORKDIR/tensorboard (pip install tensorboardX)")
+    console.add_console_args(p)
     return p
 
 
@@ -245,10 +247,10 @@ def _train(args) -> int:
         raise
     if trainer.restore():
         print(f"resuming from step {trainer.step}")
-    history = trainer.run(args.steps)
+    history = trainer.run(args.steps, progress=console.progress())
     if args.export:
         print(f"saved model -> {trainer.export(args.export)}")
     trainer.close()
     if history:
-        print(f"step {history[-1]['step']}: loss {history[-1]['total']:.4f}")
+        console.final(f"step {history[-1]['step']}: loss {history[-1]['total']:.4f}, on {console.device()}")
     return 0

@@ -44,7 +44,8 @@ class ExecOptions:
     DPT-head chunk. mesh: a (data, views) mesh to shard the views over (`vggt3_jax.make_mesh`).
     stream_chunk: None (in memory), views per device per streamed step, or "auto" (the largest that
     fits `memory_budget` bytes, default the device's free memory). host_offload: where streamed tokens
-    wait between passes ("auto" | "pinned_host" | "numpy").
+    wait between passes ("auto" | "pinned_host" | "numpy"). progress: tqdm bars over the streamed layers
+    and minibatches (off by default: quiet in notebooks and tests; the command lines turn it on).
     """
 
     ttt_steps: int | str = INFER_TTT_STEPS
@@ -53,6 +54,7 @@ class ExecOptions:
     stream_chunk: int | str | None = None
     host_offload: str = "auto"
     memory_budget: int | None = None
+    progress: bool = False
 
     def __post_init__(self):
         if self.ttt_steps != "auto" and not (isinstance(self.ttt_steps, int) and not isinstance(self.ttt_steps, bool)
@@ -69,6 +71,8 @@ class ExecOptions:
             raise ValueError(f"host_offload must be one of {HOST_OFFLOAD}, got {self.host_offload!r}")
         if self.memory_budget is not None and not _positive_int(self.memory_budget):
             raise ValueError(f"memory_budget must be a positive number of bytes, got {self.memory_budget!r}")
+        if not isinstance(self.progress, bool):
+            raise ValueError(f"progress must be True or False, got {self.progress!r}")
 
     @classmethod
     def build(cls, options: ExecOptions | None = None, **kw) -> ExecOptions:

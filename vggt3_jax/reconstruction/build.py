@@ -34,6 +34,7 @@ def reconstruct(model, images, options: ExecOptions | None = None, *, mode: str 
     `mode` crop|pad|square at width/long side `size`, default the model's own image size: 518 for the
     official models); TTT models also return the fitted localization Scene (`rec.scene`), streamed or
     not. options / exec_kw: how to run (`vggt3_jax.ExecOptions`: ttt_steps, mesh, stream_chunk, ...).
+    progress: bars while the images load and the views stream (as ExecOptions.progress; off by default).
 
     output_dir (out of core): the images and every per-view output go to `output_dir/predictions/`
     as they are produced (layout: `vggt3_jax.io.sink`) and the returned Reconstruction reads them from
@@ -42,6 +43,7 @@ def reconstruct(model, images, options: ExecOptions | None = None, *, mode: str 
     refused unless overwrite; the folder appears only once the run is complete.
     """
     opts = ExecOptions.build(options, **exec_kw)
+    opts, progress = (opts.replace(progress=True), True) if progress else (opts, opts.progress)
     size = size or model.config.dino.img_size
     if output_dir is None:
         arr, frames = load_inputs(images, mode=mode, fps=fps, size=size, progress=progress)

@@ -56,7 +56,8 @@ class Reconstruction:
         """Bundle-adjusted cameras (pycolmap; `vggt3_jax.reconstruction.ba.refine.refine` has the options, e.g. known
         `intrinsics=` at the original size); the report is `.refine_report` and is saved with it.
         model: the model that made `self`; if it has a track head (VGGT-1B), its tracks are the
-        correspondences (it runs again once per query view), else SIFT matches are."""
+        correspondences (it runs again once per query view), else SIFT matches are. progress=True: bars
+        over the matched pairs or the tracked query views."""
 
         if model is not None and model.config.track_head is not None and "tracker" not in kw:
 

@@ -33,7 +33,8 @@ def run(model, mode: str, images, options: ExecOptions | None = None, *, view_ma
     s = prep.num_views
     out = Clipped(MemorySink() if sink is None else sink, s)
     if chunk is not None:
-        preds, extras = stream(model, mode, prep.inputs, chunk, prep.opts, opts.mesh, stats, out, opts.host_offload)
+        preds, extras = stream(model, mode, prep.inputs, chunk, prep.opts, opts.mesh, stats, out, opts.host_offload,
+                               progress=opts.progress)
     else:
         preds, extras = apply_in_memory(model, mode, prep, opts.mesh)
         dense = {k: v for k, v in preds.items() if k not in CAMERA_KEYS and not isinstance(v, list)}

@@ -23,6 +23,7 @@ import numpy as np
 from flax import nnx
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
+from tqdm import tqdm
 
 from vggt3_jax import parallel
 from vggt3_jax.config.options import HOST_OFFLOAD, RunOptions
@@ -137,7 +138,7 @@ class _Device:
 
 
 def stream(model, mode: str, inp, chunk: int, opts: RunOptions, mesh=None, stats: dict | None = None,
-           sink=None, host_offload: str = "auto"):
+           sink=None, host_offload: str = "auto", progress: bool = False):
     """(predictions, extras) of `forward(mode)` with views streamed `chunk` per device at a time.
 
     inp: the runtime's padded host inputs (views a multiple of chunk × the mesh's views axis; images
@@ -146,7 +147,8 @@ def stream(model, mode: str, inp, chunk: int, opts: RunOptions, mesh=None, stats
     each minibatch leaves the device. stats (a dict) receives `peak_device_bytes` and `host_offload`.
     sink.scratch: a folder for the tokens kept between layers (host memory then holds a few minibatches
     whatever the number of views), or None: they wait in host memory, pinned host memory where every
-    device has it, numpy copies otherwise (host_offload forces either).
+    device has it, numpy copies otherwise (host_offload forces either). progress: a bar over the layers
+    (each one pass per minibatch, and the TTT fit's) and one over the dense heads' minibatches.
     """
     cfg = model.config
     module = nnx.merge(model.graphdef, model.placed_state(mesh))
@@ -154,9 +156,12 @@ def stream(model, mode: str, inp, chunk: int, opts: RunOptions, mesh=None, stats
     offload = offload_kind(mesh, scratch, host_offload)
     dev = _Device(mesh, cfg.matmul_precision, stats is not None, offload)
     stages = _Streamed(dev, Spill(scratch), inp, chunk, mesh, opts, first_view=mode != "query")
-    with mesh_scope(mesh):
-        kept, weights, cam = aggregate(module.aggregator, stages, inp.fast_weights)
-        preds, extras = _heads(dev, stages, module, kept, cam, inp, sink)
+    progress = progress and jax.process_index() == 0  # one process draws the bars
+    bar = tqdm(total=cfg.aggregator.depth, desc=f"streaming {len(stages.spans)} minibatches", unit="layer",
+               disable=not progress, leave=False)
+    with mesh_scope(mesh), bar:
+        kept, weights, cam = aggregate(module.aggregator, stages.with_bar(bar), inp.fast_weights)
+        preds, extras = _heads(dev, stages, module, kept, cam, inp, sink, progress)
     if mode == "map":
         extras["fast_weights"] = weights
     if mode == "predict":
@@ -181,7 +186,12 @@ class _Streamed:
         b, total, _, self.hh, self.ww = self.images.shape
         per_step = chunk * parallel.mesh_multiples(mesh)[1]
         self.spans = [(j, j + per_step) for j in range(0, total, per_step)]
-        self.passes = 0
+        self.passes, self.bar = 0, None
+
+    def with_bar(self, bar):
+        """These stages, `bar` advanced once per layer (after its global block)."""
+        self.bar = bar
+        return self
 
     def up(self, h):
         return self.dev.up(h if isinstance(h, jax.Array) else self.host.get(h))
@@ -210,6 +220,8 @@ class _Streamed:
                                update=lambda w, g, ref: self.dev.run(_update, block.attn, w, g, ref))
         outs = self._pass(self.dev.run(_mix, block, self.up(t), self.pos, self.dev.up(self.mask[:, a:e]), w,
                                        static=(self.grid, self.opts)) for t, (a, e) in zip(tokens, self.spans))
+        if self.bar is not None:
+            self.bar.update()
         return outs, w
 
     def _grad(self, block, tokens, w):
@@ -235,7 +247,7 @@ def _span(images, a, e):
     return images.span(a, e) if isinstance(images, ViewSource) else images[:, a:e]
 
 
-def _heads(dev, stages, module, kept, cam, inp, sink):
+def _heads(dev, stages, module, kept, cam, inp, sink, progress: bool = False):
     """The heads as `VGGT.heads` runs them, scheduled: the camera head once over every view's camera
     token (one [b, N, 2C] step), the dense heads a minibatch at a time into the sink."""
     preds, extras = {}, {}
@@ -244,7 +256,8 @@ def _heads(dev, stages, module, kept, cam, inp, sink):
         out, cam_all = dev.run(_camera, module, dev.replicated(cam), dev.replicated(stages.mask), map_cam)
         preds = dev.down(out)
         extras["cam_tokens"] = dev.down(cam_all)
-    for j, (a, _) in enumerate(stages.spans):
+    spans = tqdm(stages.spans, desc="dense heads", unit="minibatch", disable=not progress, leave=False)
+    for j, (a, _) in enumerate(spans):
         pairs = {i: (stages.up(v[j][0]), stages.up(v[j][1])) for i, v in kept.items()}
         d = dev.down(dev.run(_dense, module, pairs, static=((stages.hh, stages.ww), stages.opts)))
         for k, v in d.items():

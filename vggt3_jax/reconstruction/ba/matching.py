@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
 from vggt3_jax.data.images import InputError, read_image
 
@@ -178,7 +179,8 @@ def build_tracks(matches: dict) -> list:
     return tracks
 
 
-def correspondences(rec, max_features: int, max_pairs: int, thresh_px: float, epipolar_px: float):
+def correspondences(rec, max_features: int, max_pairs: int, thresh_px: float, epipolar_px: float,
+                    progress: bool = False):
     """Keypoints per view (original pixels) and tracks [(view, keypoint), ...]: matches that a RANSAC
     epipolar geometry keeps (`epipolar_px`) and the predicted geometry confirms (`thresh_px` model pixels)."""
     depth, K, ext = rec.depth.astype(np.float64), rec.intrinsic.astype(np.float64), rec.extrinsic.astype(np.float64)
@@ -187,7 +189,8 @@ def correspondences(rec, max_features: int, max_pairs: int, thresh_px: float, ep
     feats = [(xy + 0.5, desc) for xy, desc in feats]  # OpenCV pixel centres -> the exports' convention
     model_xy = [to_model(xy, f) for (xy, _), f in zip(feats, rec.frames)]
     matches = {}
-    for i, j in overlapping_pairs(depth, K, ext, rec._inside_original(), max_pairs):
+    pairs = overlapping_pairs(depth, K, ext, rec._inside_original(), max_pairs)
+    for i, j in tqdm(pairs, desc="matching", unit="pair", disable=not progress, leave=False):
         m = match(feats[i][1], feats[j][1])
         if len(m):
             m = m[epipolar_inliers(feats[i][0][m[:, 0]], feats[j][0][m[:, 1]], epipolar_px)]

@@ -183,7 +183,8 @@ def with_cameras(rec, extrinsic, intrinsic):
 
 def refine(rec, *, intrinsics=None, fix_intrinsics: bool | None = None, max_features: int = 4096,
            max_pairs: int = 10, thresh_px: float | None = None, max_reproj_px: float | None = None,
-           min_inliers: int = 16, tracker=None, track_queries: int = 4, track_points: int = 512):
+           min_inliers: int = 16, tracker=None, track_queries: int = 4, track_points: int = 512,
+           progress: bool = False):
     """Bundle-adjusted cameras for `rec` -> (a new Reconstruction, RefineReport). See the module docstring.
 
     tracker: correspondences from a track head (`tracks.model_tracker`) instead of SIFT: `track_points`
@@ -194,6 +195,7 @@ def refine(rec, *, intrinsics=None, fix_intrinsics: bool | None = None, max_feat
     thresh_px: the predicted-geometry check, in model pixels (default a tenth of the model image: it only
     rejects gross mismatches; the epipolar RANSAC, 1 px at 1024 px, does the fine filtering);
     max_reproj_px: the final filter, in original pixels (default 8 px at 1024 px, scaled, at least 2).
+    progress: a bar over the view pairs matched (SIFT) or the query views tracked.
     """
     known = None
     if intrinsics is not None:
@@ -209,11 +211,10 @@ def refine(rec, *, intrinsics=None, fix_intrinsics: bool | None = None, max_feat
     K, ext, depth = rec.intrinsic.astype(np.float64), rec.extrinsic.astype(np.float64), rec.depth.astype(np.float64)
     epipolar = max(1.0, orig_side / 1024)
     if tracker is None:
-        kps, kps_m, tracks = correspondences(rec, max_features, max_pairs, thresh, epipolar)
+        kps, kps_m, tracks = correspondences(rec, max_features, max_pairs, thresh, epipolar, progress)
     else:
-
         kps, kps_m, tracks = tracked(rec, tracker, queries=track_queries, max_points=track_points,
-                                     thresh_px=thresh, epipolar_px=epipolar)
+                                     thresh_px=thresh, epipolar_px=epipolar, progress=progress)
     source = "SIFT" if tracker is None else "track head"
     seen = np.bincount([v for t in tracks for v, _ in t], minlength=s)
     views = [i for i in range(s) if seen[i] >= min_inliers]

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
 from vggt3_jax.reconstruction.ba.matching import consistent, epipolar_inliers, to_original
 
@@ -52,13 +53,14 @@ def model_tracker(model, images_s3hw, ttt_steps=None):
 
 
 def correspondences(rec, tracker, *, queries: int, max_points: int, thresh_px: float, epipolar_px: float,
-                    vis_thresh: float = 0.2):
+                    vis_thresh: float = 0.2, progress: bool = False):
     """Keypoints per view (original pixels), the same in model pixels, and tracks [(view, keypoint), ...]."""
     depth, K, ext = rec.depth.astype(np.float64), rec.intrinsic.astype(np.float64), rec.extrinsic.astype(np.float64)
     images, inside = rec.predictions["images"], rec._inside_original()
     kps_m: list = [[] for _ in rec.frames]
     tracks = []
-    for q in query_views(len(rec.frames), queries):
+    for q in tqdm(query_views(len(rec.frames), queries), desc="tracking", unit="query view", disable=not progress,
+                  leave=False):
         qxy = corners(images[q], inside[q], max_points)
         if not len(qxy):
             continue
