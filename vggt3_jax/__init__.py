@@ -24,6 +24,7 @@ _EXPORTS = {
     "gather": ".parallel", "make_mesh": ".parallel",
     "Reconstruction": ".reconstruction", "reconstruct": ".reconstruction",
     "load_images": ".data.preprocess",
+    "load_exported": ".runtime.exported", "save_exported": ".runtime.export",
 }
 __all__ = sorted(_EXPORTS)
 

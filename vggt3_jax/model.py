@@ -13,9 +13,10 @@ from flax import nnx
 from vggt3_jax import parallel, runtime
 from vggt3_jax.checkpoints import saved
 from vggt3_jax.config import DTYPES, ModelConfig, resolve_config
-from vggt3_jax.config.options import ExecOptions
+from vggt3_jax.config.options import FRAMES_CHUNK, INFER_TTT_STEPS, ExecOptions
 from vggt3_jax.nn.layers import KeyStream
 from vggt3_jax.nn.vggt import VGGT
+from vggt3_jax.runtime.export import export_program
 from vggt3_jax.runtime.localization import Scene
 
 
@@ -108,6 +109,15 @@ class Model:
         weights (nothing is fitted: options.ttt_steps plays no part)."""
         preds, _ = runtime.run(self, "query", images, options, scene=scene, **exec_kw)
         return preds
+
+    def export(self, shape, platforms=("cpu",), mesh=None, mode: str = "predict", *, map_views: int | None = None,
+               ttt_steps=INFER_TTT_STEPS, frames_chunk: int = FRAMES_CHUNK) -> jax.export.Exported:
+        """This network lowered with `jax.export` for `platforms` ("cpu", "cuda", "tpu", "rocm"; several at
+        once): a `jax.export.Exported` whose arguments are (weights, inputs), the weights never baked in.
+        shape: (S, H, W) or (B, S, H, W). mesh: shard over a (data, views) mesh. mode: predict | map |
+        query (map_views: the mapped scene's view count). Nothing runs: see runtime/export.py."""
+        return export_program(self.graphdef, self.state, self.config, shape, platforms=platforms, mesh=mesh,
+                              mode=mode, map_views=map_views, ttt_steps=ttt_steps, frames_chunk=frames_chunk)
 
     def save(self, path: str, overwrite: bool = False) -> str:
         """Save parameters (orbax) and config; `load_model(path)` reads it back."""

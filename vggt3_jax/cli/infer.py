@@ -24,8 +24,10 @@ from vggt3_jax.cli.common import (
     run_command,
     with_mixer,
 )
+from vggt3_jax.cli.export import add_parser as add_export_parser
+from vggt3_jax.cli.export import cmd_export
 
-COMMANDS = ("reconstruct", "localize", "convert", "view")
+COMMANDS = ("reconstruct", "localize", "convert", "view", "export")
 
 
 def _add_model_args(p, fits: bool = True):
@@ -85,6 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--host", default="127.0.0.1", help="interface to listen on (0.0.0.0: reachable from other "
                                                        "machines, e.g. a remote GPU box; default: this machine only)")
     console.add_console_args(v, cache=False)
+    add_export_parser(sub)
     return parser
 
 
@@ -319,4 +322,4 @@ def main(argv=None) -> int:
         argv = ["reconstruct", *argv]
     args = build_parser().parse_args(argv)
     return run_command({"reconstruct": cmd_reconstruct, "localize": cmd_localize, "convert": cmd_convert,
-                        "view": cmd_view}[args.command], args)
+                        "view": cmd_view, "export": cmd_export}[args.command], args)

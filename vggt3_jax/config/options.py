@@ -105,6 +105,8 @@ class RunOptions:
     remat: str | None = None  # a jax.checkpoint_policies name applied per block (training)
     layout: Layout | None = None  # set by the runtime on a mesh; None runs on one device
     internals: bool = False  # also return the kept aggregator layers (tests, localization parity)
+    # the platforms the program is built for (an export; ops/target.py); None: the backend it runs on
+    platforms: tuple[str, ...] | None = None
 
     def replace(self, **kw) -> RunOptions:
         return dataclasses.replace(self, **kw)

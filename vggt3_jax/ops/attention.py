@@ -7,6 +7,8 @@ import math
 import jax
 import jax.numpy as jnp
 
+from vggt3_jax.ops import target
+
 
 def entropy_scale(num_tokens, ref_tokens: int):
     """λ'/λ = max(1, log_{N_T} N): keeps attention entropy from growing with the token count N.
@@ -29,9 +31,10 @@ def sdpa(q_bnhk, k_bnhk, v_bnhk, *, scale: float | None = None, dtype=None, key_
     `dtype` (e.g. bfloat16) casts the operands, as PyTorch autocast does for SDPA. `key_mask` [b, m]
     (True = attend) excludes padded keys exactly. `impl`: "library" is `jax.nn.dot_product_attention`
     (the backend may pick a fused kernel: cuDNN on GPU); "per_head" loops over heads (fast on XLA:CPU,
-    where the library call is 3× slower); "auto" takes per_head on CPU from PER_HEAD_MIN_KEYS keys on, the
-    library elsewhere. All compute the same function (float64 exactly: the library path then runs the
-    einsum reference, as the library's softmax is float32).
+    where the library call is 3× slower); "auto" takes per_head from PER_HEAD_MIN_KEYS keys on when every
+    platform the program is traced for is CPU (`ops.target`: an exported accelerator program never
+    holds the loop), the library elsewhere. All compute the same function (float64 exactly: the library
+    path then runs the einsum reference, as the library's softmax is float32).
     """
     if dtype is not None:
         q_bnhk, k_bnhk, v_bnhk = (t.astype(dtype) for t in (q_bnhk, k_bnhk, v_bnhk))
@@ -39,7 +42,7 @@ def sdpa(q_bnhk, k_bnhk, v_bnhk, *, scale: float | None = None, dtype=None, key_
         scale = 1.0 / math.sqrt(q_bnhk.shape[-1])
     if impl == "auto":
         big = k_bnhk.shape[1] >= PER_HEAD_MIN_KEYS
-        impl = "per_head" if jax.default_backend() == "cpu" and big else "library"
+        impl = "per_head" if target.cpu_only() and big else "library"
     if impl == "per_head":
         return attention_per_head(q_bnhk, k_bnhk, v_bnhk, scale=scale, key_mask=key_mask)
     if impl != "library":

@@ -9,7 +9,8 @@ rule. Measured (tiny model, 8 views of 28×28, forward + backward, 2-core CPU): 
 XLA's default level, 1.18 s -> 0.26 s at the tests' LLVM level 0. The weight gradient (`f01b_i01o`,
 needed only when the heads train: `--trainable all`) is still lax's. Depthwise convolutions (the
 ShortConv) run as multiply-adds instead of XLA:CPU's slow grouped convolution (`_depthwise`), with
-autodiff's gradients.
+autodiff's gradients, when the program is traced for CPU only (`ops.target`); accelerators get the
+grouped convolution their libraries run.
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from vggt3_jax.ops import target
+
 _NHWC = ("NHWC", "HWIO", "NHWC")
 
 
@@ -28,7 +31,7 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, r
     """`lax.conv_general_dilated`'s signature (what `nnx.Conv(conv_general_dilated=...)` calls)."""
     pads = _explicit_pads(padding, rhs.shape[:2])
     unit = lambda v: v is None or all(int(x) == 1 for x in v)  # noqa: E731
-    depthwise = feature_group_count > 1 and rhs.shape[2:] == (1, feature_group_count)
+    depthwise = feature_group_count > 1 and rhs.shape[2:] == (1, feature_group_count) and target.cpu_only()
     nhwc = lhs.ndim == 4 and dimension_numbers == lax.conv_dimension_numbers(lhs.shape, rhs.shape, _NHWC)
     if (nhwc and pads is not None and (feature_group_count == 1 or depthwise) and unit(window_strides)
             and unit(lhs_dilation) and unit(rhs_dilation) and not any(v is not None for v in kwargs.values())):

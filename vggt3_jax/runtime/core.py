@@ -29,6 +29,7 @@ from jax.sharding import PartitionSpec as P
 from vggt3_jax import parallel
 from vggt3_jax.config.options import ExecOptions, RunOptions, resolve_steps
 from vggt3_jax.nn.aggregator import InMemory, aggregate
+from vggt3_jax.ops import target
 
 MODES = ("predict", "map", "query")
 
@@ -54,7 +55,7 @@ def forward(module, mode: str, inp: Inputs, opts: RunOptions):
     cam_tokens ([mapping; query]); with opts.internals also `layers` (the kept aggregator layers).
     """
     hw = inp.images.shape[-2:]
-    with jax.default_matmul_precision(module.config.matmul_precision):
+    with jax.default_matmul_precision(module.config.matmul_precision), target.targeting(opts.platforms):
         stages = InMemory(inp.images, opts, inp.view_mask, first_view=mode != "query")
         layers, weights, cam = aggregate(module.aggregator, stages, inp.fast_weights)
         preds, cam = module.heads(layers, cam, hw, opts, inp.view_mask, inp.map_cam_tokens)
