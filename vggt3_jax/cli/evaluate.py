@@ -57,6 +57,7 @@ def overall(results: dict) -> dict:
 def cmd_run(args) -> int:
     import vggt3_jax
     from vggt3_jax.data.scenes import load_scene
+    from vggt3_jax.eval import plots
     from vggt3_jax.eval.protocols import evaluate
     from vggt3_jax.io import export
 
@@ -67,11 +68,12 @@ def cmd_run(args) -> int:
     console.loaded(args.checkpoint, model, time.perf_counter() - t0)
     model = with_mixer(model, args.mixer, args.checkpoint)
     check_exec_options(opts, model)
-    results = {}
+    results, pictures = {}, {}  # pictures: {file name: PNG}, a few hundred KB per scene
     for folder in console.bar(args.scenes, desc="scenes", unit="scene"):
         t = time.time()
         name = os.path.basename(os.path.normpath(folder))
-        results[name] = evaluate(model, load_scene(folder), opts, num_views=args.views)
+        results[name], shown = evaluate(model, load_scene(folder), opts, num_views=args.views, return_predictions=True)
+        pictures.update(plots.scene_pictures(name, shown))
         console.say(f"{name}: " + ", ".join(f"{k}={v:.4g}" for k, v in _flat(results[name]).items()
                                             if k.split(".")[-1] in ("ate", "mAA30", "abs_rel", "chamfer"))
                     + f" ({time.time() - t:.1f} s)")
@@ -84,6 +86,8 @@ def cmd_run(args) -> int:
                 f.write(markdown({name: r}))
         with open(os.path.join(tmp, "results.md"), "w") as f:
             f.write(markdown({**results, "**mean**": {k: v for k, v in summary["mean"].items()}}))
+        for file, png in pictures.items():
+            plots.write_png(os.path.join(tmp, file), png)
     console.final(f"scored {len(results)} scene{'s' if len(results) != 1 else ''} -> "
                   f"{os.path.join(args.output, 'results.json')} and results.md, {time.perf_counter() - t0:.1f} s "
                   f"on {console.device()}")

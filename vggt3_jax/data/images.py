@@ -202,7 +202,10 @@ def list_inputs(paths) -> tuple[list[str], list[str]]:
 
 
 def read_video(path: str, fps: float = 1.0) -> list[tuple[str, np.ndarray]]:
-    """Frames sampled at `fps` frames per second of video time: [(name, RGB float32)] (`video_frames`)."""
+    """Frames sampled at `fps` frames per second of video time: [(name, RGB float32)] (`video_frames`).
+
+    Every frame at once, full size, in float32 (a convenience for short clips; nothing in the package
+    calls it): iterate `video_frames` to hold one, as the loaders do."""
     return [(name, _to_unit(rgb)) for name, rgb in video_frames(path, fps)]
 
 

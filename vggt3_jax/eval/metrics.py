@@ -40,10 +40,16 @@ def rotation_angle(r: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
+def aligned_centres(pred_ext: np.ndarray, gt_ext: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(predicted camera centres after the Sim(3) Umeyama alignment to the ground truth's, ground-truth
+    centres), both [S, 3]: what `ate` scores and eval.py's trajectory plot shows."""
+    p, g = camera_centres(pred_ext), camera_centres(gt_ext)
+    return apply_sim3(umeyama(p, g), p), g
+
+
 def ate(pred_ext: np.ndarray, gt_ext: np.ndarray) -> float:
     """Absolute trajectory error: RMSE of camera centres after Sim(3) Umeyama alignment (Sturm et al. 2012)."""
-    p, g = camera_centres(pred_ext), camera_centres(gt_ext)
-    aligned = apply_sim3(umeyama(p, g), p)
+    aligned, g = aligned_centres(pred_ext, gt_ext)
     return float(np.sqrt(np.mean(np.sum((aligned - g) ** 2, -1))))
 
 
@@ -93,11 +99,15 @@ def mean_average_accuracy(pred_ext: np.ndarray, gt_ext: np.ndarray, max_threshol
     return float(np.mean([(err < th).mean() for th in range(1, max_threshold + 1)]))
 
 
+def median_scale(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> float:
+    """The one scale that brings predicted depth to the ground truth's (median ratio over valid pixels)."""
+    return np.median(gt[valid]) / np.median(pred[valid])
+
+
 def depth_metrics(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> dict:
     """Abs Rel and δ<1.25 after one median scale for the whole sequence (video-depth protocol)."""
-    p, g = pred[valid], gt[valid]
-    scale = np.median(g) / np.median(p)
-    p = p * scale
+    scale = median_scale(pred, gt, valid)
+    p, g = pred[valid] * scale, gt[valid]
     ratio = np.maximum(p / g, g / p)
     return {"abs_rel": float(np.mean(np.abs(p - g) / g)), "delta_1.25": float(np.mean(ratio < 1.25)),
             "scale": float(scale)}

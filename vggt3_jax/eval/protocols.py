@@ -75,9 +75,12 @@ def pointmap_scores(pred_pts, gt_pts, valid, key_idx, max_points: int = 20_000, 
 
 
 def evaluate(model, scene: SceneData, options: ExecOptions | None = None, *, num_views: int | None = None,
-             localization: bool = True, **exec_kw) -> dict:
+             localization: bool = True, return_predictions: bool = False, **exec_kw):
     """Every protocol the scene's ground truth supports, for `model` on the first `num_views` views,
-    run as `options` / exec_kw say (`vggt3_jax.ExecOptions`)."""
+    run as `options` / exec_kw say (`vggt3_jax.ExecOptions`) -> the scores.
+
+    return_predictions: -> (scores, shown) with what the pictures (`eval.plots`) show: the scene as
+    scored ("scene", cropped to the patch grid), the predicted "extrinsic" [S, 3, 4] and "depth" [S, h, w]."""
     opts = ExecOptions.build(options, **exec_kw)
     scene = fit_to_patches(scene if num_views is None else scene.subset(range(min(num_views, len(scene.names)))))
     images = np.moveaxis(scene.images, -1, 1)[None].astype(np.float32)
@@ -93,6 +96,8 @@ def evaluate(model, scene: SceneData, options: ExecOptions | None = None, *, num
         out["pointmap"] = pointmap_scores(pred_pts, gt_pts, valid, keyframes(len(scene.names)))
     if localization and model.config.is_ttt and len(scene.names) >= 6:
         out["localization"] = localization_scores(model, scene, opts)
+    if return_predictions:
+        return out, {"scene": scene, "extrinsic": pred_ext, "depth": depth}
     return out
 
 

@@ -168,7 +168,7 @@ class Trainer:
                     monitor.write(self.step, m)
                 if self.evaluate is not None and self.eval_every and (self.step % self.eval_every == 0
                                                                       or self.step == steps):
-                    monitor.write(self.step, self.evaluate(self.current_model()), prefix="eval/")
+                    monitor.write_eval(self.step, self.evaluate(self.current_model()))
                 self.save()
                 bar.update(1)
                 bar.set_postfix(loss=f"{m['total']:.4f}", img_s=f"{m['images_per_s']:.1f}")
@@ -181,6 +181,7 @@ class Trainer:
             self.save(force=True)
         self.ckpt.wait_until_finished()
         bar.close()
+        monitor.plot_losses()  # WORKDIR/loss_curve.png, once the run's checkpoint is safe
         return history
 
     def _one_step(self, step: int, batch: dict, t0: float) -> dict:
