@@ -114,3 +114,19 @@ def test_infer_export_bad_flags_are_one_line(tiny3, tmp_path, capsys, argv, mess
     err = capsys.readouterr().err.strip()
     assert code == 2 and err.startswith("error: ") and message in err and "\n" not in err
     assert not os.path.exists(tmp_path / "o")
+
+
+def test_map_and_query_programs_read_back_equal_the_model(tiny3, tmp_path):
+    """Run, not only lowered: the map program's scene and the query program's poses match the model's."""
+    _, model = tiny3
+    mapping, queries = _images(3, 28, 42, seed=1), _images(2, 28, 42, seed=2)
+    vggt3_jax.save_exported(model, str(tmp_path / "map"), (3, 28, 42), mode="map")
+    vggt3_jax.save_exported(model, str(tmp_path / "query"), (2, 28, 42), mode="query", map_views=3)
+    scene, preds = vggt3_jax.load_exported(str(tmp_path / "map"))(mapping)
+    ref_scene, ref_preds = model.map(mapping, return_predictions=True)
+    np.testing.assert_allclose(np.asarray(preds["depth"]), np.asarray(ref_preds["depth"]), rtol=1e-6, atol=1e-6)
+    for got, ref in zip(jax.tree.leaves(scene.fast_weights), jax.tree.leaves(ref_scene.fast_weights), strict=True):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-6, atol=1e-6)
+    got = vggt3_jax.load_exported(str(tmp_path / "query"))(queries, scene=scene)
+    ref = model.query(ref_scene, queries)
+    np.testing.assert_allclose(np.asarray(got["pose_enc"]), np.asarray(ref["pose_enc"]), rtol=1e-6, atol=1e-6)
