@@ -62,7 +62,7 @@ def test_the_weights_are_arguments_not_constants(vggt_tiny_model):
     assert len(exported.in_avals) == len(leaves) + 2  # every weight, then images and view_mask
     weight_bytes = sum(a.size * a.dtype.itemsize for a in leaves)
     assert len(exported.serialize()) < weight_bytes / 4, (len(exported.serialize()), weight_bytes)
-    # the constants it does hold are shape tables (e.g. the DPT heads' uv embedding at the image size)
+    # the constants it does hold are shape tables (e.g. the DPT heads' uv embedding factors)
     found = re.findall(r'stablehlo\.constant dense<"0x[0-9A-F]+">\s*: tensor<((?:\d+x)*\d+)x[a-z]',
                        exported.mlir_module())
     constants = {tuple(int(d) for d in dims.split("x")) for dims in found}

@@ -10,7 +10,7 @@ from flax import nnx
 from vggt3_jax.config import DPTHeadConfig
 from vggt3_jax.nn.layers import ConvTranspose, Precision, conv, layer_norm
 from vggt3_jax.ops.activations import activate_head
-from vggt3_jax.ops.posembed import uv_sincos_embed
+from vggt3_jax.ops.posembed import uv_sincos_factors
 from vggt3_jax.ops.resize import resize_bilinear_align_corners
 
 
@@ -82,12 +82,15 @@ class DPTHead(nnx.Module):
         if not self.cfg.pos_embed:
             return x_nhwc
         h, w, c = x_nhwc.shape[-3:]
-        emb = uv_sincos_embed(h, w, c, aspect)
         if self.cfg.pos_embed_float32:  # official VGGT: .float(), then the 0.1 scaling in float32
-            emb = emb.astype(np.float32) * np.float32(0.1)
+            scaled = lambda e: e.astype(np.float32) * np.float32(0.1)  # noqa: E731
         else:
-            emb = emb * 0.1
-        return x_nhwc + jnp.asarray(emb, x_nhwc.dtype)
+            scaled = lambda e: e * 0.1  # noqa: E731
+        # the [h, w, c] grid is broadcast in the graph from its per-column and per-row factors (the same
+        # values elementwise): a constant of [h, w, c] would dominate an exported program's size
+        eu, ev = (jnp.asarray(scaled(e), x_nhwc.dtype) for e in uv_sincos_factors(h, w, c, aspect))
+        half = (h, w, c // 2)
+        return x_nhwc + jnp.concatenate([jnp.broadcast_to(eu[None], half), jnp.broadcast_to(ev[:, None], half)], -1)
 
     def frames(self, layers_nqc: list, hw: tuple[int, int]):
         """Patch tokens of the four levels, each [n, h·w, C], for n frames -> (pred [n,H,W,d], conf [n,H,W]),
