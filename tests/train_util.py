@@ -17,11 +17,12 @@ def make_scenes(folder):
     return [write_scene(str(folder / f"s{i}"), make_scene(i, 8, (28, 28))) for i in range(2)]
 
 
-def trainer(scenes, workdir, steps, save_every=2, mesh=None, seed=0, workers=0):
+def trainer(scenes, workdir, steps, save_every=2, mesh=None, seed=0, workers=0, **kw):
+    """kw: more Trainer arguments (evaluate, eval_every, ...)."""
     model = init_model("scratch", "tiny", seed=0)
     data = Batches(scenes, views=4, batch=2, seed=seed, multiples=mesh_multiples(mesh))
     return Trainer(model, data, str(workdir), TrainConfig(steps=steps, **CFG), save_every=save_every, mesh=mesh,
-                   workers=workers)
+                   workers=workers, **kw)
 
 
 def log_reads(folder, index, count):

@@ -3,6 +3,7 @@ through the one runtime (`vggt3_jax.runtime`)."""
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import jax
@@ -134,4 +135,33 @@ def build_model(config: Any = "tiny", dtype: str | None = None, seed: int = 0) -
     if dtype:
         cfg = cfg.replace(dtype=dtype)
     check_dtype(cfg.dtype)
-    return Model(VGGT(cfg, KeyStream(seed)))
+    return Model(init_module(cfg, seed))
+
+
+def init_module(cfg: ModelConfig, seed: int = 0, sharding=None) -> VGGT:
+    """`VGGT(cfg, KeyStream(seed))` with the same values, its parameters made by one compiled program
+    (op by op, every initialiser compiles on its own and is too quick to enter the persistent
+    compilation cache: 33 s for the tiny model on a busy 2-core CPU, every run). The module is built
+    abstractly for its structure, then once more inside `jax.jit`. sharding: where the parameters are
+    made (e.g. replicated on a mesh); default: the default device."""
+    graphdef, abstract = nnx.split(nnx.eval_shape(lambda: VGGT(cfg, KeyStream(seed))))
+    size = sum(a.size for a in jax.tree.leaves(abstract))
+    return nnx.merge(graphdef, _init_program(cfg, seed, sharding, _init_compiler_options(size, sharding))())
+
+
+@functools.lru_cache(maxsize=8)
+def _init_program(cfg: ModelConfig, seed: int, sharding, options: tuple):
+    shardings = {} if sharding is None else {"out_shardings": sharding}
+    lowered = jax.jit(_make_state, static_argnums=(0, 1), **shardings).lower(cfg, seed)
+    return lowered.compile(compiler_options=dict(options))
+
+
+def _init_compiler_options(size: int, sharding) -> tuple:
+    """LLVM at level 0 for a small model on CPU: the ~130 random initialisers of the tiny model compile in
+    24 s instead of 54 s and run in 0.2 s; a large one (VGGT-1B's 1.2 G numbers) keeps XLA's default."""
+    platform = jax.default_backend() if sharding is None else next(iter(sharding.device_set)).platform
+    return (("xla_backend_optimization_level", 0),) if platform == "cpu" and size < 50_000_000 else ()
+
+
+def _make_state(cfg: ModelConfig, seed: int):
+    return nnx.state(VGGT(cfg, KeyStream(seed)))

@@ -16,9 +16,7 @@ from flax import nnx
 
 from vggt3_jax.checkpoints.load import load_model
 from vggt3_jax.config import ttt_config
-from vggt3_jax.model import Model
-from vggt3_jax.nn.layers import KeyStream
-from vggt3_jax.nn.vggt import VGGT
+from vggt3_jax.model import Model, init_module
 
 TRAINABLE = re.compile(r"^aggregator/global_blocks/\d+/attn/(qkv|proj|lr_fc|short_conv_qkv)/")
 
@@ -33,7 +31,7 @@ def linearize(source, config=None, *, seed: int = 0, dtype: str = "float32") -> 
     if vggt.config.is_ttt:
         raise ValueError("linearize expects a VGGT (softmax) model; this one is already VGG-T³")
     cfg = ttt_config(vggt.config).replace(dtype=dtype)
-    graphdef, state = nnx.split(VGGT(cfg, KeyStream(seed)))
+    graphdef, state = nnx.split(init_module(cfg, seed))
     old = dict(nnx.to_flat_state(vggt.state))
     new = dict(nnx.to_flat_state(state))
     for path, var in new.items():

@@ -25,7 +25,7 @@ from vggt3_jax.checkpoints.readers import hub_config, read_state_dict
 from vggt3_jax.config import ModelConfig, preset, resolve_config
 from vggt3_jax.config.official import from_hub_config
 from vggt3_jax.config.schema import ttt_config
-from vggt3_jax.model import Model, check_dtype, param_dtype
+from vggt3_jax.model import Model, check_dtype, init_module, param_dtype
 from vggt3_jax.nn.vggt import VGGT
 
 log = logging.getLogger("vggt3_jax")
@@ -139,7 +139,7 @@ def load_model(path: str, config: Any = None, dtype: str = "float32", *, strict:
     _check_finite(arrays, state_dict.source)
     graphdef, state = nnx.split(abstract)
     if not strict:  # keep fresh initial values where the checkpoint has nothing
-        _, state = nnx.split(VGGT(cfg))
+        _, state = nnx.split(init_module(cfg))
     nnx.replace_by_pure_dict(state, _nest(arrays))
     return Model(nnx.merge(graphdef, state))
 

@@ -15,7 +15,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 from flax import nnx
-from jax.sharding import NamedSharding
+from jax.sharding import NamedSharding, SingleDeviceSharding
 from jax.sharding import PartitionSpec as P
 
 from vggt3_jax import parallel, runtime
@@ -72,13 +72,14 @@ class Trainer:
         if any(m % n for m, n in zip(data.multiples, need)):
             raise ValueError(f"batches must come in multiples of the mesh's (data, views) = {need}; "
                              f"build Batches(..., multiples={need})")
-        if mesh is not None:  # parameters replicated over the mesh; batches sharded in `_put`
-            self.train, self.frozen, self.rest = (parallel.replicate(t, mesh) for t in
-                                                  (self.train, self.frozen, self.rest))
+        # Every input of the step placed explicitly (committed arrays), as a restored checkpoint's are:
+        # the first state uncommitted and a restored one committed lowered and compiled the step twice.
+        self.sharding = parameter_sharding(mesh)  # replicated over a mesh; batches sharded in `_put`
+        self.train, self.frozen, self.rest = (jax.tree.map(lambda a: parallel.global_array(a, self.sharding), t)
+                                              for t in (self.train, self.frozen, self.rest))
         self.tx, self.step_fn, self._executables = shared_step(self.graphdef, cfg, mesh is not None)
-        self.opt_state = self.tx.init(self.train)
-        if mesh is not None:  # as the step returns it: otherwise the second step compiles the program again
-            self.opt_state = parallel.replicate(self.opt_state, mesh)
+        # one program (op by op, every zeros_like compiled on its own), placed as the step returns it
+        self.opt_state = jax.jit(self.tx.init, out_shardings=self.sharding)(self.train)
         self.step = 0
         # Synchronous saves on CPU meshes (fake devices in tests), asynchronous on GPU/TPU. The CI hang
         # first blamed on async saves was the test process exhausting vm.max_map_count (tests/conftest.py).
@@ -221,7 +222,7 @@ class Trainer:
     def _put(self, batch: dict) -> dict:
         b, s = (int(v) for v in batch.pop("_global"))  # the global batch
         if self.mesh is None:
-            return jax.device_put(batch)
+            return jax.device_put(batch, self.sharding)
         spec = NamedSharding(self.mesh, P("data", "views"))  # each process hands over only its own block
         return {k: jax.make_array_from_process_local_data(spec, v, (b, s, *v.shape[2:])) for k, v in batch.items()}
 
@@ -240,6 +241,12 @@ class Trainer:
             self._it.close()
             self._it = None
             gc.collect()  # batches read ahead unlink their shared memory now (an interrupt exits with os._exit)
+
+
+def parameter_sharding(mesh):
+    """Where the step's parameters and optimiser state live: replicated over `mesh`, or on this
+    process's first device (committed to it, as orbax restores them)."""
+    return NamedSharding(mesh, P()) if mesh is not None else SingleDeviceSharding(jax.local_devices()[0])
 
 
 def param_digest(tree) -> float:

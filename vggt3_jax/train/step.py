@@ -108,7 +108,7 @@ def make_step(graphdef, tx, cfg: TrainConfig, sharded: bool = False):
         return total_loss(preds, batch)
 
     @functools.partial(jax.jit, donate_argnums=(0, 1))
-    def step(train, opt_state, frozen, rest, batch, lr):
+    def train_step(train, opt_state, frozen, rest, batch, lr):  # the name compile logs and counts see
         (loss, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(train, frozen, rest, batch)
         updates, opt_state = tx.update(grads, opt_state, train)
         updates = jax.tree.map(lambda u: (-lr * u).astype(u.dtype), updates)
@@ -116,4 +116,4 @@ def make_step(graphdef, tx, cfg: TrainConfig, sharded: bool = False):
         metrics = {**terms, "grad_norm": _norm(grads), "update_norm": _norm(updates), "param_norm": _norm(train)}
         return train, opt_state, metrics
 
-    return step
+    return train_step
