@@ -43,7 +43,10 @@ README_MAX_BYTES = 12_000
 DOCS = ["README.md"] + sorted(os.path.relpath(p, ROOT) for p in glob.glob(os.path.join(ROOT, "docs", "*.md")))
 
 # docs text -> what the test runs instead (the tiny models' scale)
-SHRINK = {"294, 518": "42, 70", "[[100.0, 50.0], [400.0, 250.0]]": "[[14.0, 7.0], [56.0, 35.0]]"}
+SHRINK = {"294, 518": "42, 70", "[[100.0, 50.0], [400.0, 250.0]]": "[[14.0, 7.0], [56.0, 35.0]]",
+          # VGG-T³'s hub id: the bundled (trained) demo VGG-T³ under vgg-ttt/ (the fixture VGGT, random
+          # weights, predicts infinite focal lengths on photos, which reconstruct refuses)
+          '"nvidia/vgg-ttt"': '"vgg-ttt"'}
 
 # the rule for shell commands that are not the project's own programs
 PROJECT_CLIS = {"infer.py": "infer", "eval.py": "eval", "train.py": "train",

@@ -176,3 +176,17 @@ def test_json_refuses_nan(tmp_path):
     with pytest.raises(ValueError):
         write_json(str(tmp_path / "x.json"), {"fx": float("nan")})
     assert os.listdir(tmp_path) == []
+
+
+def test_cameras_that_come_out_infinite_are_refused_before_anything_is_written(tmp_path):
+    """The fixture VGGT (random weights) on real photos: a finite pose encoding whose field of view is
+    ~0, so the focal length is infinite. reconstruct refuses it in one line, in memory and out of core
+    (its cameras were once unchecked, and saving failed on an infinite number in cameras.json)."""
+    vggt = vggt3_jax.load_model(assemble_weights("vggt_tiny", str(tmp_path / "w.safetensors")), config="tiny",
+                                progress=False)
+    photos = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "vggt3_jax", "demo",
+                          "example")
+    for out in (None, str(tmp_path / "out")):
+        with pytest.raises(ValueError, match=r"not finite \((extrinsic|intrinsic|world_points_from_depth)"):
+            vggt3_jax.reconstruct(vggt, photos, output_dir=out)
+    assert not os.path.exists(tmp_path / "out")

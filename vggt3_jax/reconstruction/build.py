@@ -72,12 +72,13 @@ def _run_into(model, images, opts: ExecOptions, sink):
     """One run (map for TTT models: predictions and the scene at once) with every per-view output, the
     images and the cameras' geometry in `sink`, each block checked finite -> the Scene or None."""
     mode = "map" if model.config.is_ttt else "predict"
-    preds, extras = runtime.run(model, mode, images, opts, sink=_Finite(sink))
+    checked = _Finite(sink)
+    preds, extras = runtime.run(model, mode, images, opts, sink=checked)
     pose = parallel.gather(preds["pose_enc"])
     check_finite({"pose_enc": pose})
     if not isinstance(images, runtime.ViewSource):  # on disk, the images are already there
         sink.put("images", 0, np.asarray(preds["images"]))
-    _geometry(sink, pose, preds["images"].shape[-2:])
+    _geometry(checked, pose, preds["images"].shape[-2:])  # cameras from a finite pose can still be infinite
     return Scene.from_run(model, preds, extras) if mode == "map" else None
 
 
