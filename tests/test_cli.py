@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -234,7 +235,8 @@ def test_ctrl_c_at_any_phase_is_one_line_exit_130_and_no_output(tmp_path):
             continue
         p.send_signal(signal.SIGINT)
         _, err = p.communicate(timeout=300)
-        lines = [ln for ln in err.replace("\r", "\n").splitlines() if ln.strip() and "%|" not in ln]
+        text = re.sub(r"\x1b\[[0-9;]*[A-Za-z]", "", err)  # the cursor moves of progress bars clearing
+        lines = [ln for ln in text.replace("\r", "\n").splitlines() if ln.strip() and "%|" not in ln]
         if p.returncode == 0:  # it finished between poll and signal: complete outputs, then a quiet exit
             assert (out / "predictions.npz").is_file() and lines == [], lines
             continue

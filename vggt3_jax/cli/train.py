@@ -123,7 +123,10 @@ def build_parser():
     p.add_argument("--warmup", type=int, default=1000)
     p.add_argument("--trainable", choices=["ttt", "all"], default=None,
                    help="ttt: global attention only (default with --init vggt*); all: everything (default scratch)")
-    p.add_argument("--remat", default="nothing_saveable", help="jax.checkpoint_policies name, or none")
+    p.add_argument("--remat", default="auto",
+                   help="jax.checkpoint_policies name applied per block, or none; auto (default): "
+                        f"nothing_saveable for models of embed width >= {REMAT_MIN_WIDTH} (the 1B presets), none "
+                        "below (their activations fit, and remat makes the step's compile about 1.5x slower)")
     p.add_argument("--data-workers", type=_count, default=min(4, (os.cpu_count() or 1) // 4),
                    help="worker processes decoding and augmenting images (grain); 0: in this process "
                         "(default: a quarter of the CPUs, at most 4)")
@@ -158,6 +161,9 @@ def with_run_config(args, argv: list[str]):
     return args
 
 
+REMAT_MIN_WIDTH = 512  # --remat auto: per-block remat from this embed width on
+
+
 def _local(path: str) -> str:
     """An existing file or folder as an absolute path (the same run from another folder); a name as given."""
     return os.path.abspath(path) if path and os.path.exists(path) else path
@@ -172,7 +178,13 @@ def resolve(args, model_config, mesh):
         "long_side": model_config.dino.img_size if args.long_side is None else args.long_side,
         "mesh": "none" if mesh is None else f"{mesh.shape['data']}x{mesh.shape['views']}",
         "trainable": args.trainable or ("all" if args.init == "scratch" else "ttt"),
-        "remat": None if args.remat in (None, "none", "") else args.remat})
+        "remat": _remat(args.remat, model_config)})
+
+
+def _remat(flag: str | None, model_config) -> str | None:
+    if flag == "auto":
+        return "nothing_saveable" if model_config.aggregator.embed_dim >= REMAT_MIN_WIDTH else None
+    return None if flag in (None, "none", "") else flag
 
 
 def settings(args) -> dict:
