@@ -41,8 +41,15 @@ def quiet_stderr():
 
 
 def interrupted_line(text: str):
-    """The one line an interrupted command prints, on the real stderr."""
+    """The one line an interrupted command prints, on the real stderr, on a line of its own: a progress
+    bar may have been drawing (tqdm leaves the cursor at its end), so a terminal's line is cleared first
+    and elsewhere (a log file) the line starts anew once tqdm has been in use."""
     sys.stdout.flush()
+    fd = _STDERR[0] if _STDERR else 2
+    if os.isatty(fd):
+        text = "\r\x1b[K" + text
+    elif "tqdm" in sys.modules:
+        text = "\n" + text
     if _STDERR:
         os.write(_STDERR[0], (text + "\n").encode())
     else:
