@@ -88,8 +88,8 @@ def test_ctrl_c_ends_training_in_one_line_with_its_workers(scenes, tmp_path):
     out, err = proc.communicate(timeout=120)
     lines = [ln for ln in err.replace("\r", "\n").splitlines() if ln.strip() and not ln.startswith("training")]
     assert proc.returncode == 130 and "Traceback" not in err, err[-3000:]
-    assert any("interrupted: the checkpoints saved in" in ln for ln in err.replace("\r", "\n").splitlines()), err
-    assert lines == [], lines  # nothing but the bar and that line
+    said = [ln for ln in lines if ln.startswith("interrupted: the checkpoints saved in")]  # a line of its own
+    assert len(said) == 1 and lines == said, lines  # nothing but the bar and that line
     time.sleep(2)
     assert len(workers) >= 2 and not [w for w in workers if os.path.exists(f"/proc/{w}")], "workers outlived it"
 
