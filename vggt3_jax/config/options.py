@@ -23,13 +23,15 @@ MESH_AXES = {"data", "views"}
 HOST_OFFLOAD = ("auto", "pinned_host", "numpy")  # where streamed tokens wait between passes
 
 
+def check_steps(ttt_steps) -> None:
+    if ttt_steps != "auto" and (isinstance(ttt_steps, bool) or not isinstance(ttt_steps, int) or ttt_steps < 0):
+        raise ValueError(f"ttt_steps must be a non-negative int or 'auto', got {ttt_steps!r}")
+
+
 def resolve_steps(ttt_steps, num_views: int) -> int:
     """1 | 2 | "auto" (= 2 + N//1000, the official heuristic for N views)."""
-    if ttt_steps == "auto":
-        return 2 + num_views // 1000
-    if isinstance(ttt_steps, bool) or not isinstance(ttt_steps, int) or ttt_steps < 0:
-        raise ValueError(f"ttt_steps must be a non-negative int or 'auto', got {ttt_steps!r}")
-    return ttt_steps
+    check_steps(ttt_steps)
+    return 2 + num_views // 1000 if ttt_steps == "auto" else ttt_steps
 
 
 def _positive_int(x) -> bool:
@@ -57,9 +59,7 @@ class ExecOptions:
     progress: bool = False
 
     def __post_init__(self):
-        if self.ttt_steps != "auto" and not (isinstance(self.ttt_steps, int) and not isinstance(self.ttt_steps, bool)
-                                             and self.ttt_steps >= 0):
-            raise ValueError(f"ttt_steps must be a non-negative int or 'auto', got {self.ttt_steps!r}")
+        check_steps(self.ttt_steps)
         if not _positive_int(self.frames_chunk):
             raise ValueError(f"frames_chunk must be a positive number of views, got {self.frames_chunk!r}")
         if self.mesh is not None and not (isinstance(self.mesh, Mesh) and set(self.mesh.axis_names) == MESH_AXES):

@@ -48,7 +48,6 @@ class Aggregator(nnx.Module):
         self.patch_size = cfg.patch_size
         self.patch_start_idx = 1 + a.num_register_tokens
         self.kept_layers = cfg.kept_layers
-        self.is_ttt = cfg.is_ttt
 
     def normalize(self, images_bs3hw):
         """[0, 1] images [b, s, 3, H, W] -> ImageNet-normalised channels-last [b, s, H, W, 3]."""
