@@ -181,22 +181,28 @@ def with_cameras(rec, extrinsic, intrinsic):
     return dataclasses.replace(rec, predictions=p)
 
 
-def refine(rec, *, intrinsics=None, fix_intrinsics: bool | None = None, max_features: int = 4096,
-           max_pairs: int = 10, thresh_px: float | None = None, max_reproj_px: float | None = None,
-           min_inliers: int = 16, tracker=None, track_queries: int = 4, track_points: int = 512,
-           progress: bool = False):
-    """Bundle-adjusted cameras for `rec` -> (a new Reconstruction, RefineReport). See the module docstring.
-
-    tracker: correspondences from a track head (`tracks.model_tracker`) instead of SIFT: `track_points`
-    corners in each of `track_queries` query views, followed through every view (`vggt3_jax.reconstruction.ba.tracks`).
+def refine(rec, *, intrinsics=None, fix_intrinsics: bool | None = None, shared_camera: bool = False,
+           camera_model: str = "PINHOLE", fixed_poses: dict | None = None, progress: bool = False,
+           max_features: int = 4096, max_pairs: int = 10, thresh_px: float | None = None,
+           max_reproj_px: float | None = None, min_inliers: int = 16, tracker=None, track_queries: int = 4,
+           track_points: int = 512):
+    """Refined cameras for `rec` -> (a new Reconstruction, RefineReport). See the module docstring.
 
     intrinsics: known K at the original image size ([3, 3] or [S, 3, 3]); they replace the predicted
     ones and stay fixed (fix_intrinsics defaults to True with them, False without).
-    thresh_px: the predicted-geometry check, in model pixels (default a tenth of the model image: it only
-    rejects gross mismatches; the epipolar RANSAC, 1 px at 1024 px, does the fine filtering);
-    max_reproj_px: the final filter, in original pixels (default 8 px at 1024 px, scaled, at least 2).
-    progress: a bar over the view pairs matched (SIFT) or the query views tracked.
+    shared_camera: one camera (intrinsics) for every view, e.g. the frames of one video; then every
+    view's original image must have the same size.
+    camera_model: the COLMAP camera model bundle adjustment fits: "PINHOLE" (fx, fy, cx, cy),
+    "SIMPLE_RADIAL" (f, cx, cy, k) or "OPENCV" (fx, fy, cx, cy, k1, k2, p1, p2). The returned
+    `intrinsic` is the pinhole part; distortion parameters are in the report (`cameras`).
+    fixed_poses: {view index: [3, 4] camera-from-world in `rec`'s frame} held fixed in bundle
+    adjustment; the result is then in the frame of those poses (no Sim(3) back to the prediction).
+    progress: bars over feature extraction and the view pairs matched (or the query views tracked).
+    tracker: correspondences from a track head (`tracks.model_tracker`) instead of SIFT: `track_points`
+    corners in each of `track_queries` query views, followed through every view.
     """
+    if shared_camera or camera_model != "PINHOLE" or fixed_poses:
+        raise NotImplementedError("shared_camera, camera_model and fixed_poses arrive with the pycolmap pipeline")
     known = None
     if intrinsics is not None:
         rec = with_intrinsics(rec, intrinsics)
