@@ -103,8 +103,12 @@ def test_overwrite_replaces_the_whole_output_folder(photos, ckpt, tmp_path, caps
     (out / "mine.txt").write_text("the user's own file")
     assert cli.main(run) == 2 and "--overwrite" in capsys.readouterr().err
     assert (out / "mine.txt").exists() and len(os.listdir(out / "depth")) > 1  # refused: untouched
+    assert cli.main([*run, "--overwrite"]) == 2  # not a previous run's outputs alone: still refused
+    assert "holds files vggt3-jax did not write (mine.txt)" in capsys.readouterr().err
+    assert (out / "mine.txt").exists() and len(os.listdir(out / "depth")) > 1
+    (out / "mine.txt").unlink()
+    (out / "depth" / "view_0000.png").unlink()  # a run's own folder, changed inside, is still its own
     assert cli.main([*run, "--overwrite"]) == 0
-    assert not (out / "mine.txt").exists()  # replaced whole: no file of the earlier run is left beside
     assert np.load(out / "predictions.npz")["depth"].shape[0] == 1
     assert len(json.loads((out / "cameras.json").read_text())["views"]) == 1
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary left behind
@@ -214,7 +218,7 @@ def test_bundle_adjustment_and_known_intrinsics(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_ctrl_c_at_any_phase_is_one_line_exit_130_and_no_output(tmp_path):
+def test_ctrl_c_or_sigterm_at_any_phase_is_one_line_and_no_output(tmp_path):
     """SIGINT while JAX imports, while the model loads and compiles, while it runs and while it saves:
     exit 130, one line, nothing written (also when a library swallows the KeyboardInterrupt). infer.py
     installs its SIGINT handler itself, so an inherited 'ignore SIGINT' does not matter (and no
@@ -224,7 +228,7 @@ def test_ctrl_c_at_any_phase_is_one_line_exit_130_and_no_output(tmp_path):
 
     example = os.path.join(ROOT, "vggt3_jax", "demo", "example")
     interrupted = 0
-    for delay in (1.0, 4.0, 8.0):
+    for delay, sig in ((1.0, signal.SIGINT), (4.0, signal.SIGTERM), (8.0, signal.SIGINT), (6.0, signal.SIGTERM)):
         out = tmp_path / f"out{delay}"
         p = subprocess.Popen([sys.executable, os.path.join(ROOT, "infer.py"), example, "--checkpoint", "demo",
                               "--stream-chunk", "1", "--output", str(out)], stdout=subprocess.PIPE,
@@ -233,14 +237,14 @@ def test_ctrl_c_at_any_phase_is_one_line_exit_130_and_no_output(tmp_path):
         if p.poll() is not None:  # finished first: nothing to interrupt at this delay
             p.communicate()
             continue
-        p.send_signal(signal.SIGINT)
+        p.send_signal(sig)  # SIGTERM (schedulers, preemption) is handled as SIGINT, exit 128 + 15
         _, err = p.communicate(timeout=300)
         text = re.sub(r"\x1b\[[0-9;]*[A-Za-z]", "", err)  # the cursor moves of progress bars clearing
         lines = [ln for ln in text.replace("\r", "\n").splitlines() if ln.strip() and "%|" not in ln]
         if p.returncode == 0:  # it finished between poll and signal: complete outputs, then a quiet exit
             assert (out / "predictions.npz").is_file() and lines == [], lines
             continue
-        assert p.returncode == 130 and lines == ["interrupted: nothing was written"], (delay, p.returncode, lines)
+        assert p.returncode == 128 + sig and lines == ["interrupted: nothing was written"], (delay, p.returncode, lines)
         assert not out.exists() and not [f for f in os.listdir(tmp_path) if f.startswith(f".out{delay}")]
         interrupted += 1
-    assert interrupted >= 2, "the run finished before most interrupts: it was too short to test"
+    assert interrupted >= 3, "the run finished before most interrupts: it was too short to test"

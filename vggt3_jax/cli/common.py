@@ -17,6 +17,7 @@ from vggt3_jax.cli import console
 from vggt3_jax.config.options import INFER_TTT_STEPS, TTT_STEP_CHOICES
 
 
+
 class UsageError(ValueError):
     """A command-line argument that cannot work (reported in one line)."""
 
@@ -100,10 +101,9 @@ def user_errors() -> tuple:
 
 def run_command(fn, args, extra_errors: tuple = (), interrupted: str = "nothing was written") -> int:
     """fn(args) -> exit code, with the shared one-line error reporting (`interrupted`: what Ctrl-C left)."""
-    from vggt3_jax.io.atomic import INTERRUPTED, install_interrupt_handler, raise_if_interrupted
+    from vggt3_jax.io.atomic import DISK_ERRNOS, INTERRUPTED, install_interrupt_handler, raise_if_interrupted
 
-    previous = signal.getsignal(signal.SIGINT)
-    install_interrupt_handler()
+    previous = install_interrupt_handler()
     fmt = warnings.formatwarning
     warnings.formatwarning = lambda msg, *a, **k: f"warning: {msg}\n"  # one line, no source excerpt
     try:
@@ -114,12 +114,16 @@ def run_command(fn, args, extra_errors: tuple = (), interrupted: str = "nothing 
             return code
     except KeyboardInterrupt:  # staged outputs were removed on the way up
         _exit_interrupted(interrupted)
-    except (*user_errors(), *extra_errors) as e:
+    except (*user_errors(), *extra_errors, OSError) as e:
         if INTERRUPTED.is_set():  # a library turned the interrupt into an error of its own
             _exit_interrupted(interrupted)
+        if isinstance(e, OSError) and not isinstance(e, (*user_errors(), *extra_errors)) \
+                and e.errno not in DISK_ERRNOS:
+            raise
         if os.environ.get("VGGT3_DEBUG"):
             raise
-        print("error: " + "; ".join(line.strip() for line in str(e).splitlines() if line.strip()), file=sys.stderr)
+        text = _disk_line(e, interrupted) if isinstance(e, OSError) and e.errno in DISK_ERRNOS else str(e)
+        print("error: " + "; ".join(line.strip() for line in text.splitlines() if line.strip()), file=sys.stderr)
         return 2
     except BaseException:
         if INTERRUPTED.is_set():  # e.g. orbax's restore thread, interrupted mid-read, raised its own error
@@ -127,12 +131,19 @@ def run_command(fn, args, extra_errors: tuple = (), interrupted: str = "nothing 
         raise
     finally:
         warnings.formatwarning = fmt
-        signal.signal(signal.SIGINT, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _disk_line(e: OSError, left: str) -> str:
+    where = f" writing {e.filename}" if e.filename else ""
+    return (f"{e.strerror or os.strerror(e.errno)}{where}: free space (or pick an output folder on another disk) "
+            f"and run the command again ({left})")
 
 
 def _exit_interrupted(what: str):
-    from vggt3_jax.io.atomic import interrupted_line, quiet_stderr
+    from vggt3_jax.io.atomic import exit_code, interrupted_line, quiet_stderr
 
     quiet_stderr()  # (the SIGINT handler already has) library threads still unwinding print nothing more
     interrupted_line(f"interrupted: {what}")
-    os._exit(130)  # not a normal exit: tearing down XLA's threads mid-compile can segfault (exit -11)
+    os._exit(exit_code())  # not a normal exit: tearing down XLA's threads mid-compile can segfault (exit -11)

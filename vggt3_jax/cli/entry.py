@@ -2,7 +2,7 @@
 
 `infer.py`, `eval.py`, `train.py` and the console scripts (vggt3-infer, vggt3-eval, vggt3-train) all
 start here. This module imports nothing heavy, so an interrupt during the first seconds of imports
-also ends with one line and exit code 130.
+also ends with one line and exit code 130 (143 for SIGTERM).
 """
 
 import importlib
@@ -13,17 +13,18 @@ import sys
 COMMANDS = {"infer": "vggt3_jax.cli.infer", "eval": "vggt3_jax.cli.evaluate", "train": "vggt3_jax.cli.train"}
 
 
-def _exit_interrupted(signum=None, frame=None):
+def _exit_interrupted(signum=signal.SIGINT, frame=None):
     print("interrupted: nothing was written", file=sys.stderr)
     sys.stderr.flush()
-    os._exit(130)
+    os._exit(128 + int(signum))  # 130 for SIGINT (Ctrl-C), 143 for SIGTERM (schedulers, preemption)
 
 
 def run(command: str) -> int:
     # While the imports run nothing is written, so Ctrl-C ends the process at once, from the handler:
     # a KeyboardInterrupt raised inside an extension's import (jaxlib's nanobind code) can escape as a
     # C++ exception and abort the process (SIGABRT) instead.
-    signal.signal(signal.SIGINT, _exit_interrupted)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, _exit_interrupted)
     try:
         main = importlib.import_module(COMMANDS[command]).main
     except KeyboardInterrupt:  # a SIGINT raised before the handler was installed
@@ -31,7 +32,8 @@ def run(command: str) -> int:
     code = main()  # its run_command takes over SIGINT meanwhile
     # the command has ended (outputs complete, or nothing written): a Ctrl-C while the interpreter
     # shuts down would only turn its exit code into a signal death
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)
     return code
 
 

@@ -58,11 +58,15 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--points", choices=["depth", "pointmap"], default="depth",
                    help="points from unprojected depth (default) or the point head")
     r.add_argument("--output", default="output", help="output folder (new or empty, unless --overwrite)")
-    r.add_argument("--overwrite", action="store_true", help="replace a non-empty --output (atomically)")
+    r.add_argument("--overwrite", action="store_true", help="replace a previous run's outputs in --output "
+                                                            "(atomically; a folder of other files is refused)")
     r.add_argument("--out-of-core", action="store_true",
                    help="write images and per-view outputs to --output/predictions/ as they are produced and "
                         "stream the views (--stream-chunk auto unless given): host memory stays flat in the "
-                        "number of views, which disk bounds instead")
+                        "number of views, which disk bounds instead. Resumable: the same command after a "
+                        "kill continues where it stopped")
+    r.add_argument("--restart", action="store_true", help="with --out-of-core: discard an interrupted run's "
+                                                          "progress instead of continuing it")
     r.add_argument("--ba", action="store_true", help="refine the cameras by bundle adjustment (pycolmap) on "
                                                      "features matched across overlapping views")
     r.add_argument("--intrinsics", help="known intrinsics at the original image size: JSON (3×3 shared, or per "
@@ -164,10 +168,10 @@ def cmd_reconstruct(args) -> int:
         args.inputs = [os.path.join(DEMO_DIR, "example")]
     if not 0 <= args.conf_percentile <= 100:
         raise UsageError(f"--conf-percentile {args.conf_percentile}: expected a percentile in [0, 100]")
-    export.check_writable(args.output, args.overwrite)
     _check_camera_args(args)
     opts, _, _ = exec_options(args), _size(args.size), _fps(args.fps)
     files, _ = list_inputs(args.inputs)  # bad paths are reported before any model is loaded
+    export.check_writable(args.output, args.overwrite, inputs=files)
     _warn_demo(args.checkpoint, files)
     t0 = time.perf_counter()
     model = load(args)  # also settles --size
@@ -177,10 +181,7 @@ def cmd_reconstruct(args) -> int:
     run = dict(mode=args.mode, fps=args.fps, size=args.size)
     save = dict(conf_percentile=args.conf_percentile, source=args.points)
     if args.out_of_core:
-        with export.replaced_dir(args.output, overwrite=True) as tmp:  # the whole folder appears at the end
-            rec = _run(vggt3_jax.reconstruct, model, files, opts, output_dir=tmp, overwrite=True, **run)
-            summary = _save(rec, tmp, args.output, **save)
-        summary["out_dir"] = os.path.abspath(args.output)
+        summary = _out_of_core(model, files, opts, args, run, save)
     else:
         rec = _cameras(_run(vggt3_jax.reconstruct, model, files, opts, **run), args, model)
         summary = _save(rec, args.output, args.output, overwrite=args.overwrite, **save)
@@ -188,6 +189,31 @@ def cmd_reconstruct(args) -> int:
                   f"kept (conf ≥ p{args.conf_percentile:g}), {time.perf_counter() - t0:.1f} s on {console.device()}, "
                   f"peak host memory {_peak_rss_gib():.2f} GiB; next: python infer.py view {shlex.quote(args.output)}")
     return 0
+
+
+def _out_of_core(model, files, opts, args, run: dict, save: dict) -> dict:
+    """The resumable run: its staging folder keeps each phase's outputs as it completes; the folder's
+    contents become --output only at the end (exports included)."""
+    from vggt3_jax.io.atomic import resumable_dir
+    from vggt3_jax.reconstruction import build
+
+    fp = build.fingerprint(model, files, opts, **run)
+    with resumable_dir(args.output, args.overwrite, fp, inputs=files, restart=args.restart) as (tmp, journal):
+        if journal.resumed:
+            console.say(f"continuing the interrupted run in {tmp} ({_progress(journal, model)})")
+        rec = _run(build.into_folder, model, files, opts, folder=tmp, journal=journal, **run)
+        summary = journal.get("exports") or _save(rec, tmp, args.output, **save)
+        journal.record("exports", summary)
+    return summary | {"out_dir": os.path.abspath(args.output)}
+
+
+def _progress(journal, model) -> str:
+    passes = 1 + 2 * model.config.aggregator.depth
+    if journal.get("predictions"):
+        return "predictions done, exports next"
+    if journal.get("heads"):
+        return f"all {passes} passes done, heads: {journal.get('heads')} minibatches"
+    return f"{journal.get('passes', 0)} of {passes} passes over the views done"
 
 
 def _run(fn, model, files, opts, **kw):
@@ -321,5 +347,8 @@ def main(argv=None) -> int:
     if not argv or (argv[0] not in COMMANDS and argv[0] not in ("-h", "--help")):
         argv = ["reconstruct", *argv]
     args = build_parser().parse_args(argv)
+    left = "nothing was written"
+    if args.command == "reconstruct" and args.out_of_core:
+        left = "the progress is kept; the same command continues it (--restart discards it)"
     return run_command({"reconstruct": cmd_reconstruct, "localize": cmd_localize, "convert": cmd_convert,
-                        "view": cmd_view, "export": cmd_export}[args.command], args)
+                        "view": cmd_view, "export": cmd_export}[args.command], args, interrupted=left)

@@ -7,13 +7,19 @@ Each writes to a temporary name in the destination's own folder (same file syste
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
-import shutil
 import signal
 import sys
 import tempfile
 import threading
+
+from vggt3_jax.data.images import InputError
+from vggt3_jax.io import folders, journal
+
+# out of disk space or quota, a file too large, a read-only file system: the user can fix it and rerun
+DISK_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS)
 
 # Set by the command lines' SIGINT handler. A KeyboardInterrupt that lands inside a gc callback or a
 # library's `except BaseException` is swallowed by Python; checking the flag before every commit keeps
@@ -56,10 +62,21 @@ def interrupted_line(text: str):
         print(text, file=sys.stderr, flush=True)
 
 
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)  # Ctrl-C, and what schedulers and preemption send
+RECEIVED: list = []  # the stop signal that set INTERRUPTED
+
+
+def exit_code() -> int:
+    """128 + the stop signal's number, as a shell reports a process that signal ended (130, 143)."""
+    return 128 + int(RECEIVED[0] if RECEIVED else signal.SIGINT)
+
+
 def install_interrupt_handler():
-    """SIGINT sets INTERRUPTED and raises; a KeyboardInterrupt Python could only report as "ignored"
-    (raised in a gc callback) stays silent: the flag ends the run with the one line the CLIs print."""
+    """SIGINT and SIGTERM set INTERRUPTED and raise KeyboardInterrupt (so staged outputs are removed on
+    the way up); a KeyboardInterrupt Python could only report as "ignored" (raised in a gc callback)
+    stays silent: the flag ends the run with the one line the CLIs print. -> the previous handlers."""
     def handler(signum, frame):
+        RECEIVED[:] = [signum]
         INTERRUPTED.set()
         quiet_stderr()  # library threads unwinding from here (orbax's asyncio loop) print tracebacks
         raise KeyboardInterrupt
@@ -70,8 +87,11 @@ def install_interrupt_handler():
         if not issubclass(info.exc_type, KeyboardInterrupt):
             default_hook(info)
 
-    signal.signal(signal.SIGINT, handler)
+    previous = {s: signal.getsignal(s) for s in STOP_SIGNALS}
+    for s in STOP_SIGNALS:
+        signal.signal(s, handler)
     sys.unraisablehook = unraisable
+    return previous
 
 
 @contextlib.contextmanager
@@ -85,6 +105,7 @@ def atomic_file(path: str, mode: str = "w"):
         with os.fdopen(fd, mode) as f:
             yield f
         raise_if_interrupted()
+        folders.follow_umask(tmp)
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
@@ -98,54 +119,69 @@ def write_json(path: str, obj, indent: int = 1):
         json.dump(obj, f, indent=indent, allow_nan=False)
 
 
-def _temp_dir_beside(path: str, prefix: str) -> str:
-    """A new temporary folder in `path`'s parent (created if needed): same file system, atomic renames."""
-    parent = os.path.dirname(path)
-    os.makedirs(parent, exist_ok=True)
-    return tempfile.mkdtemp(prefix=prefix, dir=parent)
-
-
 @contextlib.contextmanager
 def staged_dir(out_dir: str):
-    """Yield a temporary folder next to `out_dir`; on success move its files into `out_dir` (merged)."""
+    """Yield a staging folder for `out_dir`; on success move its files into `out_dir` (merged: files of
+    the same name are replaced, nothing else is touched)."""
     out_dir = os.path.abspath(out_dir)
-    tmp = _temp_dir_beside(out_dir, f".{os.path.basename(out_dir)}.partial-")
+    folders.clear_stale(out_dir, keep_resumable=True)
+    staging = folders.new_staging(out_dir)
     try:
-        yield tmp
+        yield staging.path
         raise_if_interrupted()
         os.makedirs(out_dir, exist_ok=True)
-        for root, _, files in os.walk(tmp):
-            rel = os.path.relpath(root, tmp)
-            os.makedirs(os.path.join(out_dir, rel), exist_ok=True)
+        for root, dirs, files in os.walk(staging.path):
+            rel = os.path.relpath(root, staging.path)
+            for d in dirs:
+                os.makedirs(os.path.join(out_dir, rel, d), exist_ok=True)
             for f in files:
-                os.replace(os.path.join(root, f), os.path.join(out_dir, rel, f))
+                if not (rel == "." and f == folders.STAGING_MARK):
+                    os.replace(os.path.join(root, f), os.path.join(out_dir, rel, f))
+                    journal.fault("export")
     finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        staging.remove()
 
 
 @contextlib.contextmanager
 def replaced_dir(path: str, overwrite: bool = False):
-    """Yield a temporary folder that becomes `path` on success (an existing one is replaced if overwrite)."""
+    """Yield a staging folder that becomes `path` on success. An existing non-empty `path` is refused
+    unless overwrite, and replaced then only if it holds a previous run's outputs alone
+    (`io.folders.check_output`); an existing empty one (a mount point) is filled in place."""
     path = os.path.abspath(os.fspath(path))
-    if os.path.exists(path) and not overwrite:
-        raise FileExistsError(f"{path} already exists (pass overwrite=True to replace it)")
-    tmp = _temp_dir_beside(path, f".tmp-{os.path.basename(path)}-")
+    folders.check_output(path, overwrite)
+    folders.clear_stale(path, keep_resumable=True)
+    staging = folders.new_staging(path)
     try:
-        yield tmp
+        yield staging.path
         raise_if_interrupted()
-        if not os.path.exists(path):
-            os.replace(tmp, path)
-            return
-        # the old folder steps aside first and goes only once the new one is in place: a failure at
-        # any point leaves one complete folder at `path`
-        old = _temp_dir_beside(path, f".old-{os.path.basename(path)}-")
-        os.replace(path, os.path.join(old, "previous"))
-        try:
-            os.replace(tmp, path)
-        except BaseException:
-            os.replace(os.path.join(old, "previous"), path)
-            raise
-        finally:
-            shutil.rmtree(old, ignore_errors=True)
+        folders.commit(staging, overwrite)
     finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        staging.remove()
+
+
+@contextlib.contextmanager
+def resumable_dir(path: str, overwrite: bool, fingerprint: dict, inputs=(), restart: bool = False):
+    """Yield (staging folder, `Journal`) for a long run whose outputs become `path`, as `replaced_dir`,
+    except that the staging folder has a fixed name and survives an interrupt (Ctrl-C, SIGTERM, a full
+    disk, a kill): the same run started again (same fingerprint) finds it and continues from its
+    journal. Another run's progress is refused by name unless `restart`, which discards it."""
+    path = os.path.abspath(os.fspath(path))
+    folders.check_output(path, overwrite, inputs)
+    kept = folders.clear_stale(path, keep_resumable=not restart)
+    for old in kept:
+        if journal.Journal.fingerprint_of(old) not in (None, fingerprint):
+            raise InputError(f"{old}: holds the progress of an interrupted run with other inputs, model or options; "
+                             "run that command again to continue it, or pass --restart (restart=True) to discard it")
+    staging = folders.Staging(kept[0], path, True, created=False) if kept else folders.new_staging(path, True)
+    record = journal.Journal(staging.path, fingerprint)
+    try:
+        yield staging.path, record
+        raise_if_interrupted()
+        os.remove(record.path)  # the record goes first: killed before the commit, the run starts over
+        folders.commit(staging, overwrite)
+    except BaseException as e:
+        if isinstance(e, KeyboardInterrupt) or (isinstance(e, OSError) and e.errno in DISK_ERRNOS):
+            staging.release()  # interrupted, or out of disk: the progress stays for the next run
+        else:
+            staging.remove()  # a bad input or model: nothing worth continuing
+        raise

@@ -11,32 +11,21 @@ import os
 import cv2
 import numpy as np
 
-from vggt3_jax.data.images import VIDEO_EXTS, InputError, needs_reorienting, read_image
+from vggt3_jax.data.images import VIDEO_EXTS, needs_reorienting, read_image
+from vggt3_jax.io import folders
 from vggt3_jax.io.atomic import replaced_dir, staged_dir, write_json  # noqa: F401  (the exports' writers)
 
 staged_output = staged_dir  # the folder writer of every export
 
 
-def check_writable(out_dir: str, overwrite: bool | None = None):
-    """Fail before any work if `out_dir` cannot become the output folder.
+def check_writable(out_dir: str, overwrite: bool | None = None, inputs=()):
+    """Fail before any work if `out_dir` cannot become the output folder (`io.folders.check_output`).
 
     overwrite=False (the reconstruct command): an existing non-empty folder is refused; True: it will be
-    replaced whole; None: files are added to an existing folder (localize, evaluate).
+    replaced whole, if it holds only a previous run's outputs; None: files are added to an existing
+    folder (localize, evaluate). An output folder that contains one of `inputs` is refused.
     """
-
-    out_dir = os.path.abspath(out_dir)
-    if os.path.isfile(out_dir):
-        raise InputError(f"{out_dir}: is an existing file; expected a folder for the outputs")
-    probe = out_dir
-    while not os.path.exists(probe):
-        probe = os.path.dirname(probe)
-    if not os.path.isdir(probe):
-        raise InputError(f"{out_dir}: {probe} is a file, so no output folder can be made there")
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise InputError(f"{out_dir}: output folder is not writable; expected a folder you can write to")
-    if overwrite is False and probe == out_dir and os.listdir(out_dir):
-        raise InputError(f"{out_dir}: the output folder is not empty ({len(os.listdir(out_dir))} entries); pass "
-                         "--overwrite (overwrite=True) to replace it, or name a new folder")
+    folders.check_output(out_dir, overwrite, inputs)
 
 
 def write_ply(path: str, xyz: np.ndarray, rgb: np.ndarray):

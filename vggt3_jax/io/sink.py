@@ -39,8 +39,11 @@ class DiskSink:
     """Per-view outputs of one scene ([1, n, ...] blocks of views) into `folder` as `.npy` files: I/O only
     (what the values are, and whether they are good, is the caller's business)."""
 
-    def __init__(self, folder: str, num_views: int):
+    def __init__(self, folder: str, num_views: int, journal=None):
+        """journal: a resumable run's record (`io.journal`); outputs an interrupted run wrote are
+        opened, not recreated, and the streamed run records its progress in it."""
         self.folder, self.num_views, self._arrays = os.path.abspath(folder), num_views, {}
+        self.journal = journal
         os.makedirs(self.folder, exist_ok=True)
 
     @property
@@ -55,9 +58,19 @@ class DiskSink:
             raise ValueError(f"a disk sink holds one scene of {self.num_views} views: expected [1, views, ...] "
                              f"blocks of {key!r} within them, got {block.shape} at view {start}")
         if key not in self._arrays:
-            self._arrays[key] = DiskArray.create(os.path.join(self.folder, key + ".npy"),
-                                                 (self.num_views, *block.shape[2:]), block.dtype)
+            path, shape = os.path.join(self.folder, key + ".npy"), (self.num_views, *block.shape[2:])
+            old = self._written(path) if self.journal is not None and self.journal.resumed else None
+            fits = old is not None and old.shape == shape and old.dtype == block.dtype
+            self._arrays[key] = old if fits else DiskArray.create(path, shape, block.dtype)
         self._arrays[key].write(start, block[0])
+
+    @staticmethod
+    def _written(path: str):
+        """The output an interrupted run began (its recorded views are intact), or None."""
+        try:
+            return DiskArray(path)
+        except (OSError, ValueError):
+            return None
 
     def arrays(self) -> dict:
         return dict(self._arrays)

@@ -123,7 +123,8 @@ def views(a, start: int, stop: int) -> np.ndarray:
 class Spill:
     """Named host arrays kept in files under `folder` (None: kept in memory, the default): `put` stores
     and returns a handle, `get` reads it back. A name put again replaces its file, so a streamed
-    forward that rewrites every layer's tokens uses the disk of one layer."""
+    forward that rewrites every layer's tokens uses the disk of one layer. `ref(name)` is a handle to
+    a file an earlier (interrupted) run put, read only when asked."""
 
     def __init__(self, folder: str | None):
         self.folder = folder
@@ -137,11 +138,18 @@ class Spill:
         a = np.asarray(a)
         out = DiskArray.create(path, a.shape, a.dtype)
         out.write(0, a)
+    def ref(self, name: str) -> str:
+        return os.path.join(self.folder, name + ".npy")
+
         return out
 
     @staticmethod
     def get(handle) -> np.ndarray:
-        return np.asarray(handle)
+        return np.asarray(DiskArray(handle) if isinstance(handle, str) else handle)
+
+    @staticmethod
+    def path(handle) -> str:
+        return handle if isinstance(handle, str) else handle.path
 
 
 class PaddedViews:

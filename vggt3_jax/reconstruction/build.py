@@ -2,18 +2,20 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 
+import jax
 import numpy as np
 
 from vggt3_jax import parallel, runtime
 from vggt3_jax.config.options import ExecOptions
-from vggt3_jax.data.images import Frame
+from vggt3_jax.data.images import Frame, list_inputs
 from vggt3_jax.data.preprocess import load_images, load_images_to
 from vggt3_jax.io import store
-from vggt3_jax.io.atomic import replaced_dir
-from vggt3_jax.io.export import check_writable
-from vggt3_jax.io.sink import DiskSink, open_predictions, write_frames
+from vggt3_jax.io.atomic import resumable_dir
+from vggt3_jax.io.sink import DiskSink, open_predictions, read_frames, write_frames
 from vggt3_jax.ops.geometry import pose_encoding_to_extri_intri, unproject_depth_map_to_point_map
 from vggt3_jax.reconstruction.core import Reconstruction, check_finite
 from vggt3_jax.runtime.localization import Scene
@@ -27,7 +29,7 @@ def _as_frames(images: np.ndarray) -> list:
 
 def reconstruct(model, images, options: ExecOptions | None = None, *, mode: str = "crop", fps: float = 1.0,
                 size: int | None = None, progress: bool = False, output_dir: str | None = None,
-                overwrite: bool = False, **exec_kw) -> Reconstruction:
+                overwrite: bool = False, restart: bool = False, **exec_kw) -> Reconstruction:
     """Reconstruct a folder, a list of paths (images or videos) or an array [S,3,H,W] in [0, 1].
 
     Paths are loaded and preprocessed as the official demos do, bit for bit (`vggt3_jax.load_images`:
@@ -40,7 +42,10 @@ def reconstruct(model, images, options: ExecOptions | None = None, *, mode: str 
     as they are produced (layout: `vggt3_jax.io.sink`) and the returned Reconstruction reads them from
     there a view at a time; with stream_chunk, host memory no longer grows with the number of views.
     `rec.save(output_dir)` then adds the other exports to the same folder. A non-empty output_dir is
-    refused unless overwrite; the folder appears only once the run is complete.
+    refused unless overwrite (and replaced then only if it holds a previous run's outputs alone); the
+    folder's contents appear only once the run is complete. The run is resumable: interrupted
+    (Ctrl-C, SIGTERM, a kill, a full disk), the same call again continues where it stopped and gives
+    the same outputs, bit for bit; restart=True discards an interrupted run's progress instead.
     """
     opts = ExecOptions.build(options, **exec_kw)
     opts, progress = (opts.replace(progress=True), True) if progress else (opts, opts.progress)
@@ -50,22 +55,63 @@ def reconstruct(model, images, options: ExecOptions | None = None, *, mode: str 
         sink = MemorySink()
         scene = _run_into(model, arr, opts, sink)
         return Reconstruction({k: np.asarray(v)[0] for k, v in sink.arrays().items()}, frames, scene)
-    check_writable(output_dir, overwrite)
-    with replaced_dir(output_dir, overwrite=True) as tmp:
-        folder = os.path.join(tmp, "predictions")
-        os.makedirs(folder)
+    paths = list_inputs(images)[0] if _is_paths(images) else []
+    fp = fingerprint(model, images, opts, mode=mode, fps=fps, size=size)
+    with resumable_dir(output_dir, overwrite, fp, inputs=paths, restart=restart) as (tmp, journal):
+        into_folder(model, images, opts, folder=tmp, journal=journal, mode=mode, fps=fps, size=size, progress=progress)
+    return _opened(os.path.abspath(output_dir))
+
+
+def into_folder(model, images, opts: ExecOptions, *, folder: str, journal, mode: str, fps: float, size: int,
+                progress: bool | None = None) -> Reconstruction:
+    """The out-of-core run into `folder` (a `resumable_dir` staging folder), each phase recorded in
+    `journal` as it completes and skipped when an interrupted run already recorded it: the images,
+    the passes and heads (`runtime.streaming`), the predictions. -> the Reconstruction in `folder`."""
+    pred = os.path.join(folder, "predictions")
+    os.makedirs(pred, exist_ok=True)
+    progress = opts.progress if progress is None else progress
+    if journal.get("images") is None:
         disk, frames = load_inputs(images, mode=mode, fps=fps, size=size, progress=progress,
-                                   to=os.path.join(folder, "images.npy"), patch=model.config.patch_size)
-        sink = DiskSink(folder, len(frames))
-        try:
-            scene = _run_into(model, store.PaddedViews(disk, len(disk)), opts, sink)
-        finally:
-            sink.close()
-        write_frames(folder, frames)
+                                   to=os.path.join(pred, "images.npy"), patch=model.config.patch_size)
+        write_frames(pred, frames)
+        journal.record("images", len(frames), files=[disk.path, os.path.join(pred, "frames.json")])
+    disk, frames = store.DiskArray(os.path.join(pred, "images.npy")), read_frames(pred)
+    if journal.get("predictions") is None:
+        if journal.get("chunk") is not None:  # the interrupted run's minibatches
+            opts = opts.replace(stream_chunk=journal.get("chunk"))
+        sink = DiskSink(pred, len(frames), journal)
+        scene = _run_into(model, store.PaddedViews(disk, len(disk)), opts, sink)
+        sink.close()
         if scene is not None:
-            scene.save(os.path.join(tmp, "scene.npz"))
-    pred = os.path.join(os.path.abspath(output_dir), "predictions")
-    return Reconstruction(open_predictions(pred), frames, scene, folder=pred)
+            scene.save(os.path.join(folder, "scene.npz"))
+        written = [os.path.join(pred, n) for n in os.listdir(pred)]
+        journal.record("predictions", files=written + ([os.path.join(folder, "scene.npz")] if scene else []))
+    return _opened(folder)
+
+
+def _opened(folder: str) -> Reconstruction:
+    pred, scene = os.path.join(folder, "predictions"), os.path.join(folder, "scene.npz")
+    return Reconstruction(open_predictions(pred), read_frames(pred),
+                          Scene.load(scene) if os.path.exists(scene) else None, folder=pred)
+
+
+def fingerprint(model, images, opts: ExecOptions, **load) -> dict:
+    """What makes two runs the same run (a resumed run must be): the model's config and a digest of its
+    weights, the inputs (paths with size and modification time, or an array's bytes), the options."""
+    h = hashlib.blake2b(repr(model.config).encode(), digest_size=16)
+    for leaf in jax.tree.leaves(model.state):
+        flat = np.asarray(leaf).reshape(-1)
+        h.update(f"{leaf.shape}{leaf.dtype}".encode())
+        h.update(np.ascontiguousarray(flat[:: max(1, flat.size // 65536)]).tobytes())
+    if _is_paths(images):
+        files = list_inputs(images)[0]
+        inputs = [[os.path.realpath(f), os.stat(f).st_size, os.stat(f).st_mtime_ns] for f in files]
+    else:
+        inputs = hashlib.blake2b(np.ascontiguousarray(images, np.float32).tobytes(), digest_size=16).hexdigest()
+    mesh = None if opts.mesh is None else dict(opts.mesh.shape)
+    run = dict(ttt_steps=opts.ttt_steps, stream_chunk=opts.stream_chunk, mesh=mesh, host_offload=opts.host_offload,
+               memory_budget=opts.memory_budget, frames_chunk=opts.frames_chunk)
+    return json.loads(json.dumps({"model": h.hexdigest(), "inputs": inputs, "load": load, "run": run}, default=str))
 
 
 def _run_into(model, images, opts: ExecOptions, sink):
@@ -102,7 +148,7 @@ class _Finite:
     """A sink that refuses blocks with NaN/Inf (a damaged checkpoint or input) before they are kept."""
 
     def __init__(self, sink):
-        self.sink, self.scratch = sink, sink.scratch
+        self.sink, self.scratch, self.journal = sink, sink.scratch, getattr(sink, "journal", None)
 
     def put(self, key: str, start: int, block) -> None:
         block = np.asarray(block)

@@ -2,7 +2,8 @@
 
 A sink has `put(key, start, block)` (views [start, start + n) of output `key` from a [b, n, ...] block),
 `arrays()` (every output it holds, by key) and `scratch` (a folder where a streamed run may keep its
-tokens between layers, or None for host memory). `MemorySink` is the default; `io.sink.DiskSink`
+tokens between layers, or None for host memory) and `journal` (where a resumable run records its
+progress, or None). `MemorySink` is the default; `io.sink.DiskSink`
 writes `.npy` files for out-of-core runs. The runtime clips padded views before a sink sees them.
 """
 
@@ -15,6 +16,7 @@ import numpy as np
 
 class Sink(Protocol):
     scratch: str | None
+    journal: object | None  # a resumable run's progress record (`io.journal.Journal`), or None
 
     def put(self, key: str, start: int, block) -> None: ...
 
@@ -25,7 +27,7 @@ class MemorySink:
     """Outputs in memory: a whole-call block is kept as it is (a device or sharded array stays one);
     minibatch blocks are concatenated over views when `arrays` is asked."""
 
-    scratch = None
+    scratch = journal = None
 
     def __init__(self):
         self._blocks: dict[str, list] = {}
@@ -47,6 +49,7 @@ class Clipped:
 
     def __init__(self, sink, num_views: int):
         self.sink, self.num_views, self.scratch = sink, num_views, sink.scratch
+        self.journal = getattr(sink, "journal", None)
 
     def put(self, key: str, start: int, block) -> None:
         n = min(block.shape[1], self.num_views - start)

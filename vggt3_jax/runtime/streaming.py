@@ -27,7 +27,8 @@ from tqdm import tqdm
 
 from vggt3_jax import parallel
 from vggt3_jax.config.options import HOST_OFFLOAD, RunOptions
-from vggt3_jax.io.store import Spill
+from vggt3_jax.io.journal import fault
+from vggt3_jax.io.store import Spill, is_lazy
 from vggt3_jax.nn.aggregator import (
     aggregate,
     camera_tokens,
@@ -155,30 +156,48 @@ def stream(model, mode: str, inp, chunk: int, opts: RunOptions, mesh=None, stats
     scratch = sink.scratch
     offload = offload_kind(mesh, scratch, host_offload)
     dev = _Device(mesh, cfg.matmul_precision, stats is not None, offload)
-    stages = _Streamed(dev, Spill(scratch), inp, chunk, mesh, opts, first_view=mode != "query")
+    journal = _journal(getattr(sink, "journal", None) if scratch else None, chunk)
+    stages = _Streamed(dev, Spill(scratch), inp, chunk, mesh, opts, first_view=mode != "query", journal=journal)
     progress = progress and jax.process_index() == 0  # one process draws the bars
     bar = tqdm(total=cfg.aggregator.depth, desc=f"streaming {len(stages.spans)} minibatches", unit="layer",
                disable=not progress, leave=False)
     with mesh_scope(mesh), bar:
         kept, weights, cam = aggregate(module.aggregator, stages.with_bar(bar), inp.fast_weights)
+        stages.record()
         preds, extras = _heads(dev, stages, module, kept, cam, inp, sink, progress)
     if mode == "map":
         extras["fast_weights"] = weights
     if mode == "predict":
         extras.pop("cam_tokens", None)
     if opts.internals:
-        extras["layers"] = {i: np.concatenate([np.concatenate([dev.host(f), dev.host(g)], -1) for f, g in v], axis=1)
+        host = lambda h: dev.host(stages.value(h))  # noqa: E731
+        extras["layers"] = {i: np.concatenate([np.concatenate([host(f), host(g)], -1) for f, g in v], axis=1)
                             for i, v in kept.items()}
     if stats is not None:
         stats["peak_device_bytes"], stats["host_offload"] = dev.peak_bytes, offload
     return preds, extras
 
 
+def _journal(journal, chunk: int):
+    """A resumable run's record (None: not resumable), its minibatch size fixed by its first run."""
+    if journal is not None and journal.get("chunk", chunk) != chunk:
+        raise ValueError(f"the interrupted run being continued streamed {journal.get('chunk')} views at a time; "
+                         f"pass --stream-chunk {journal.get('chunk')} (or restart it)")
+    if journal is not None and journal.get("chunk") is None:
+        journal.record("chunk", chunk)
+    return journal
+
+
 class _Streamed:
     """`aggregate`'s stages over host minibatches: a token value is the list of every minibatch's
-    tokens (host handles), each stage one pass of jitted module steps over the minibatches."""
+    tokens (host handles), each stage one pass of jitted module steps over the minibatches.
 
-    def __init__(self, dev, host, inp, chunk, mesh, opts, first_view):
+    With a journal (a resumable out-of-core run), each pass is recorded once its spilled tokens (and
+    the layers kept, and the fitted fast weights) are on disk; a rerun replays the layer loop and skips
+    the recorded passes, reading the last one's tokens back (the two spill slots alternate, so the
+    last recorded pass's slot is intact while the next pass writes the other)."""
+
+    def __init__(self, dev, host, inp, chunk, mesh, opts, first_view, journal=None):
         self.dev, self.host, self.opts, self.first_view = dev, host, opts, first_view
         images = inp.images  # a ViewSource is read a span at a time; arrays come to the host once
         self.images = images if isinstance(images, ViewSource) else parallel.gather(images)
@@ -186,21 +205,49 @@ class _Streamed:
         b, total, _, self.hh, self.ww = self.images.shape
         per_step = chunk * parallel.mesh_multiples(mesh)[1]
         self.spans = [(j, j + per_step) for j in range(0, total, per_step)]
-        self.passes, self.bar = 0, None
+        self.passes, self.bar, self.layer = 0, None, 0
+        self.journal, self.pending = journal, []
+        self.done = journal.get("passes", 0) if journal is not None else 0
 
     def with_bar(self, bar):
         """These stages, `bar` advanced once per layer (after its global block)."""
         self.bar = bar
         return self
 
+    def record(self):
+        """The passes run since the last record, recorded once their files are on disk."""
+        if self.journal is not None and self.passes > self.done:
+            self.journal.record("passes", self.passes, files=self.pending)
+            self.done, self.pending = self.passes, []
+
+    def _skips(self) -> bool:
+        """Whether the next pass was recorded by an interrupted run (its outputs are on disk)."""
+        return self.passes < self.done
+
+    def value(self, h):
+        return self.host.get(h) if isinstance(h, str) else h
+
     def up(self, h):
         return self.dev.up(h if isinstance(h, jax.Array) else self.host.get(h))
+
+    def _put(self, name, x):
+        h = self.host.put(name, x)
+        if self.journal is not None:
+            self.pending.append(Spill.path(h))
+        return h
 
     def _pass(self, outs):
         """One pass's outputs kept; spilled, passes alternate between two slots: a pass never overwrites
         its own input, and a kept layer is copied out before the slot comes round again."""
         self.passes += 1
-        return [self.host.put(f"tokens{self.passes % 2}_{j}", self.dev.keep(o)) for j, o in enumerate(outs)]
+        names = [f"tokens{self.passes % 2}_{j}" for j in range(len(self.spans))]
+        if self.passes <= self.done:
+            return [self.host.ref(n) for n in names]
+        kept = []
+        for name, o in zip(names, outs):
+            kept.append(self._put(name, self.dev.keep(o)))
+            fault("spill")
+        return kept
 
     def embed(self, agg):
         p = agg.patch_size
@@ -210,19 +257,35 @@ class _Streamed:
                                        static=(self.first_view and a == 0, self.opts.layout)) for a, e in self.spans)
 
     def frame(self, block, tokens):
+        self.record()
         return self._pass(self.dev.run(frame_step, block, self.up(t), self.pos, static=(self.opts,)) for t in tokens)
 
     def mix(self, block, tokens, frozen):
+        self.record()
+        self.layer += 1
         w = frozen
         if w is None and isinstance(block.attn, FastWeightAttention):  # the TTT fit: G summed over minibatches
-            w = block.attn.fit(lambda w: self._grad(block, tokens, w), self.mask.shape[0],
-                               jnp.promote_types(tokens[0].dtype, jnp.float32), self.opts.ttt_steps,
-                               update=lambda w, g, ref: self.dev.run(_update, block.attn, w, g, ref))
+            w = self._weights(block, tokens)
         outs = self._pass(self.dev.run(_mix, block, self.up(t), self.pos, self.dev.up(self.mask[:, a:e]), w,
                                        static=(self.grid, self.opts)) for t, (a, e) in zip(tokens, self.spans))
         if self.bar is not None:
             self.bar.update()
         return outs, w
+
+    def _weights(self, block, tokens):
+        """The layer's fitted fast weights: fitted here (and saved when resumable), or the saved ones."""
+        path = None if self.journal is None else self.host.ref(f"fast_weights{self.layer}")[:-4] + ".npz"
+        if self._skips() and path is not None:
+            tree = jax.tree.structure(block.attn.initial_weights(self.mask.shape[0], jnp.float32))
+            with np.load(path) as z:
+                return jax.tree.unflatten(tree, [self.dev.replicated(z[f"w{i}"]) for i in range(tree.num_leaves)])
+        w = block.attn.fit(lambda w: self._grad(block, tokens, w), self.mask.shape[0],
+                           jnp.promote_types(self.value(tokens[0]).dtype, jnp.float32), self.opts.ttt_steps,
+                           update=lambda w, g, ref: self.dev.run(_update, block.attn, w, g, ref))
+        if path is not None:
+            np.savez(path, **{f"w{i}": self.dev.host(x) for i, x in enumerate(jax.tree.leaves(w))})
+            self.pending.append(path)
+        return w
 
     def _grad(self, block, tokens, w):
         g = None
@@ -235,8 +298,11 @@ class _Streamed:
     def keep(self, frame_out, global_out):
         """A kept layer: its frame and global halves, each minibatch in its own files when spilled."""
         i = self.passes
-        return [(self.host.put(f"layer{i}_{j}_frame", f), self.host.put(f"layer{i}_{j}_global", g))
-                for j, (f, g) in enumerate(zip(frame_out, global_out))]
+        names = [(f"layer{i}_{j}_frame", f"layer{i}_{j}_global") for j in range(len(self.spans))]
+        if self.passes <= self.done:  # kept by the interrupted run
+            return [(self.host.ref(a), self.host.ref(b)) for a, b in names]
+        return [(self._put(a, self.value(f)), self._put(b, self.value(g)))
+                for (a, b), f, g in zip(names, frame_out, global_out)]
 
     def camera_tokens(self, frame_out, global_out):  # [b, s, 2C] of every view: small, kept on the host
         return np.concatenate([self.dev.down(_camera_tokens(self.up(f), self.up(g)))
@@ -256,10 +322,20 @@ def _heads(dev, stages, module, kept, cam, inp, sink, progress: bool = False):
         out, cam_all = dev.run(_camera, module, dev.replicated(cam), dev.replicated(stages.mask), map_cam)
         preds = dev.down(out)
         extras["cam_tokens"] = dev.down(cam_all)
-    spans = tqdm(stages.spans, desc="dense heads", unit="minibatch", disable=not progress, leave=False)
-    for j, (a, _) in enumerate(spans):
+    journal = stages.journal
+    done = 0 if journal is None else journal.get("heads", 0)
+    spans = tqdm(stages.spans, desc="dense heads", unit="minibatch", disable=not progress, leave=False,
+                 initial=done)
+    for j, (a, _) in enumerate(stages.spans):
+        if j < done:  # written by the interrupted run
+            continue
         pairs = {i: (stages.up(v[j][0]), stages.up(v[j][1])) for i, v in kept.items()}
         d = dev.down(dev.run(_dense, module, pairs, static=((stages.hh, stages.ww), stages.opts)))
         for k, v in d.items():
             sink.put(k, a, v)
+        spans.update()
+        if journal is not None:
+            fault("dense")
+            journal.record("heads", j + 1, files=[v.path for v in sink.arrays().values() if is_lazy(v)])
+    spans.close()
     return preds, extras
