@@ -71,9 +71,11 @@ def test_viewer_serves_the_page_the_scene_and_its_controls(folder, capsys):
         assert shown == len(rec.points(50.0)[0]) > 0  # the p50 cloud, as saved
         frusta = [m for m in msgs if m["type"] == "CameraFrustumMessage"]
         assert len(frusta) == 8 and all(m["props"]["_image_data"] is not None for m in frusta)
-        labels = {m["props"]["label"] for m in msgs if m["type"].startswith("Gui") and "props" in m}
+        labels = {m["props"].get("label") for m in msgs if m["type"].startswith("Gui") and "props" in m}
         assert {"confidence percentile", "points from frames", "points from", "point size", "show cameras",
                 "cameras"} <= labels
+        drawn = [m["props"]["_markdown"] for m in msgs if m["type"] == "GuiMarkdownMessage"]
+        assert any(f"{shown:,}" in d and "points drawn" in d for d in drawn)  # the count, in the page
         view.percentile.value = 90  # the controls redraw (what a browser's slider does through viser)
         assert view.draw_points() == len(rec.points(90.0)[0]) < shown
         view.frames.value = rec.names[3]
@@ -84,6 +86,21 @@ def test_viewer_serves_the_page_the_scene_and_its_controls(folder, capsys):
         assert np.allclose(view.rec.extrinsic[:, :, 3], refined[:, :, 3] + 0.5, atol=1e-6)
     finally:
         server.stop()
+
+
+def test_the_first_view_is_the_first_camera_backed_off(folder):
+    from vggt3_jax.cli.viewer import first_view, open_scene
+
+    rec, _ = open_scene(folder)
+    centre = np.array([0.1, -0.2, 0.3])
+    pose = first_view(rec, centre, back_off=0.5)
+    w2c = rec.extrinsic[0]
+    cam = -w2c[:, :3].T @ w2c[:, 3]  # camera 0's centre in the world
+    axis = pose["look_at"] - pose["position"]
+    assert np.allclose(axis / np.linalg.norm(axis), w2c[2, :3], atol=1e-6)  # looking along its optical axis
+    assert np.isclose(np.linalg.norm(axis), 1.5 * pose["distance"])
+    assert np.allclose(pose["position"] + centre, cam - 0.5 * pose["distance"] * w2c[2, :3], atol=1e-6)
+    assert np.allclose(pose["up"], -w2c[1, :3]) and np.isclose(pose["distance"], np.median(rec.view_depth(0)))
 
 
 def test_view_command_refuses_a_folder_without_predictions(tmp_path, capsys):

@@ -1,6 +1,6 @@
 """The command lines' entry point: Ctrl-C handling is installed before JAX is imported.
 
-`infer.py`, `eval.py`, `train.py` and the console scripts (vggt3-infer, vggt3-eval, vggt3-train) all
+`infer.py`, `eval.py`, `train.py` and the console scripts (vggt3-infer, vggt3-eval, vggt3-train, vggt3-app) all
 start here. This module imports nothing heavy, so an interrupt during the first seconds of imports
 also ends with one line and exit code 130 (143 for SIGTERM).
 """
@@ -47,3 +47,8 @@ def evaluate():
 
 def train():
     sys.exit(run("train"))
+
+
+def app():
+    sys.argv.insert(1, "app")  # vggt3-app ARGS is infer.py app ARGS
+    sys.exit(run("infer"))

@@ -1,4 +1,4 @@
-"""`python infer.py`: reconstruct (default), localize, convert, view.
+"""`python infer.py`: reconstruct (default), localize, convert, view, export, app (the web page: cli/app.py).
 
 Bad input (paths, images, checkpoints, output folders) ends with one line on stderr naming the
 culprit and what was expected, exit code 2, no traceback and no partial outputs.
@@ -16,6 +16,8 @@ import time
 
 from vggt3_jax.checkpoints.names import DEMO_DIR, DEMO_NAME  # the bundled model/ and example/ (vggt3_jax/demo)
 from vggt3_jax.cli import console
+from vggt3_jax.cli.app import add_parser as add_app_parser
+from vggt3_jax.cli.app import cmd_app
 from vggt3_jax.cli.common import (
     UsageError,
     add_run_args,
@@ -27,7 +29,7 @@ from vggt3_jax.cli.common import (
 from vggt3_jax.cli.export import add_parser as add_export_parser
 from vggt3_jax.cli.export import cmd_export
 
-COMMANDS = ("reconstruct", "localize", "convert", "view", "export")
+COMMANDS = ("reconstruct", "localize", "convert", "view", "export", "app")
 
 
 def _add_model_args(p, fits: bool = True):
@@ -92,6 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
                                                        "machines, e.g. a remote GPU box; default: this machine only)")
     console.add_console_args(v, cache=False)
     add_export_parser(sub)
+    add_app_parser(sub)
     return parser
 
 
@@ -351,4 +354,5 @@ def main(argv=None) -> int:
     if args.command == "reconstruct" and args.out_of_core:
         left = "the progress is kept; the same command continues it (--restart discards it)"
     return run_command({"reconstruct": cmd_reconstruct, "localize": cmd_localize, "convert": cmd_convert,
-                        "view": cmd_view, "export": cmd_export}[args.command], args, interrupted=left)
+                        "view": cmd_view, "export": cmd_export, "app": cmd_app}[args.command], args,
+                       interrupted=left)

@@ -1,0 +1,278 @@
+"""`infer.py app` in a real browser: Debian's headless Chromium driven by selenium through the system
+chromedriver (no browser download). One app server (and its worker process) and one browser per module.
+
+Without Chromium these tests fail when CI is set (.ci/run sets it) and skip with the reason elsewhere.
+VGGT3_APP_SCREENSHOTS=DIR writes the page before and after a run to DIR/app_before.png, app_after.png
+(docs/images holds the committed ones: VGGT3_APP_SCREENSHOTS=docs/images pytest -n 0 tests/test_app_browser.py).
+"""
+
+import io
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+import zipfile
+
+import numpy as np
+import pytest
+from PIL import Image
+from util import SHARED
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+PHOTOS = os.path.join(SHARED, "data", "vggt_examples", "kitchen", "images")
+EXAMPLE = os.path.join(ROOT, "vggt3_jax", "demo", "example")
+WIDTH, HEIGHT = 1280, 800
+
+
+def _missing(reason: str):
+    if os.environ.get("CI"):
+        pytest.fail(f"{reason} (CI is set: the browser tests must run)")
+    pytest.skip(reason)
+
+
+@pytest.fixture(scope="module")
+def browser():
+    try:
+        from selenium import webdriver
+        from selenium.webdriver.chrome.service import Service
+    except ImportError:
+        _missing("selenium is not installed: pip install -e '.[test]'")
+    chrome = next(filter(None, map(shutil.which, ("chromium", "chromium-browser", "google-chrome"))), None)
+    driver = shutil.which("chromedriver")
+    if chrome is None or driver is None:
+        _missing("no headless Chromium here: apt-get install chromium chromium-driver")
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = chrome
+    for a in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", f"--window-size={WIDTH},{HEIGHT}",
+              "--use-angle=swiftshader", "--enable-unsafe-swiftshader"):  # WebGL without a GPU
+        opts.add_argument(a)
+    d = webdriver.Chrome(service=Service(driver), options=opts)
+    d.execute_cdp_cmd("Emulation.setDeviceMetricsOverride",
+                      {"width": WIDTH, "height": HEIGHT, "deviceScaleFactor": 1, "mobile": False})
+    yield d
+    d.quit()
+
+
+@pytest.fixture(scope="module")
+def app(tmp_path_factory):
+    from vggt3_jax.cli import app as app_mod
+
+    out = tmp_path_factory.mktemp("app") / "runs"
+    the_app, httpd = app_mod.start(str(out), port=0)
+    yield the_app, f"http://127.0.0.1:{httpd.server_address[1]}"
+    httpd.shutdown()
+    the_app.close()
+
+
+def _wait(fn, timeout=60.0, what="the page"):
+    end = time.time() + timeout
+    while time.time() < end:
+        value = fn()
+        if value:
+            return value
+        time.sleep(0.2)
+    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+
+
+def _open(browser, url):
+    browser.switch_to.default_content()
+    browser.get(url)
+    _wait(lambda: browser.execute_script("return document.body.dataset.ready === '1'"), what="a session")
+    return browser.execute_script("return document.body.dataset.session")
+
+
+def _text(browser, css):
+    return browser.find_element("css selector", css).text
+
+
+def _screenshot(browser) -> np.ndarray:
+    return np.asarray(Image.open(io.BytesIO(browser.get_screenshot_as_png())).convert("RGB")).astype(np.int16)
+
+
+def _drawn(browser) -> int:
+    """The viewer's own count of the points it sent to the browser (its panel, in the DOM)."""
+    m = re.search(r"([\d,]+) points drawn", browser.find_element("tag name", "body").text)
+    return int(m.group(1).replace(",", "")) if m else -1
+
+
+def _view_pixels(browser, left: int = 0) -> np.ndarray:
+    """The 3D view's pixels: the page right of `left`, without viser's panel (the right 340 px) and its
+    axes gizmo (the bottom-left corner); viser's note that WebGL runs in software is hidden first."""
+    browser.execute_script("""for (const e of document.querySelectorAll('[class*="Notification"]'))
+        if (e.textContent.includes('Software WebGL')) e.style.display = 'none';""")
+    time.sleep(0.5)
+    img = _screenshot(browser)[:, left:-340].copy()
+    img[-80:, :80] = 255
+    return img
+
+
+def _extent(img: np.ndarray) -> float:
+    """The share of the view that the drawn scene's bounding box spans (background: white)."""
+    mask = np.abs(img - 255).max(-1) > 40
+    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+    return 0.0 if not len(rows) else float(np.ptp(rows) + 1) * float(np.ptp(cols) + 1) / mask.size
+
+
+def _save(browser, name):
+    folder = os.environ.get("VGGT3_APP_SCREENSHOTS")
+    if folder:
+        os.makedirs(folder, exist_ok=True)
+        browser.save_screenshot(os.path.join(folder, name))
+
+
+def test_page_loads_with_its_controls(app, browser):
+    _, url = app
+    _open(browser, url)
+    assert browser.title.startswith("vggt3-jax")
+    for css in ("#files", "#checkpoint", "#mode", "#conf", "#steps", "#ba", "#focal", "#run"):
+        assert browser.find_element("css selector", css)
+    assert browser.find_element("css selector", "#checkpoint").get_attribute("value") == "demo"
+    assert not browser.find_element("css selector", "#run").is_enabled()  # nothing uploaded yet
+
+
+def test_a_text_file_named_jpg_is_refused_in_the_page(app, browser, tmp_path):
+    the_app, url = app
+    sid = _open(browser, url)
+    bad = tmp_path / "notes.jpg"
+    bad.write_text("not a photo\n")
+    browser.find_element("css selector", "#files").send_keys(str(bad))
+    _wait(lambda: _text(browser, "#error"), what="the error")
+    assert "notes.jpg: not a JPEG file (it holds text); expected a JPEG image" in _text(browser, "#error")
+    assert the_app.sessions[sid].uploads == {}  # refused, and nothing kept of it
+    assert not os.listdir(os.path.join(the_app.sessions[sid].folder, "uploads"))
+    assert json.load(urllib.request.urlopen(f"{url}/api/status?session={sid}"))["state"] == "idle"  # still up
+
+
+def test_upload_limit_and_separate_tabs(app):
+    the_app, url = app
+
+    def call(method, path, data=None):
+        try:
+            return json.load(urllib.request.urlopen(urllib.request.Request(url + path, data, method=method)))
+        except urllib.error.HTTPError as e:
+            return json.load(e)
+
+    a, b = (call("POST", "/api/session")["session"] for _ in range(2))
+    photo = open(os.path.join(EXAMPLE, sorted(os.listdir(EXAMPLE))[0]), "rb").read()
+    assert call("PUT", f"/api/upload?session={a}&name=v.png", photo)["uploads"] == ["v.png"]
+    assert call("GET", f"/api/status?session={b}")["uploads"] == []  # the other tab sees nothing of it
+    assert the_app.sessions[a].folder != the_app.sessions[b].folder
+    limit, the_app.max_upload = the_app.max_upload, len(photo) + 10
+    try:
+        err = call("PUT", f"/api/upload?session={a}&name=w.png", photo)["error"]
+    finally:
+        the_app.max_upload = limit
+    assert "w.png:" in err and "--max-upload-mb" in err
+    assert call("PUT", f"/api/upload?session={a}&name=x.txt", b"hi")["error"].startswith("x.txt: not an image")
+    assert "expected a percentile" in call("POST", f"/api/run?session={a}", b'{"conf_percentile": 101}')["error"]
+    assert call("POST", f"/api/run?session={a}", b'{"checkpoint": "/no/such/checkpoint"}')["state"] == "queued"
+    done = _wait(lambda: (st := call("GET", f"/api/status?session={a}"))["state"] == "error" and st, 60, "the error")
+    assert "/no/such/checkpoint" in done["error"] and "internal error" not in done["error"]
+
+
+@pytest.fixture(scope="module")
+def finished(app, browser):
+    """Three shared photos uploaded and reconstructed in the page: (session id, its folder)."""
+    if not os.path.isdir(PHOTOS):
+        pytest.skip(f"the shared photos are not here ({PHOTOS}: ../shared is absent)")
+    the_app, url = app
+    sid = _open(browser, url)
+    photos = [os.path.join(PHOTOS, n) for n in sorted(os.listdir(PHOTOS))[:3]]
+    browser.find_element("css selector", "#files").send_keys("\n".join(photos))
+    _wait(lambda: len(browser.find_elements("css selector", "#uploads li")) == 3, what="three uploads")
+    browser.find_element("css selector", "#conf").clear()
+    browser.find_element("css selector", "#conf").send_keys("30")
+    _save(browser, "app_before.png")
+    browser.find_element("css selector", "#run").click()
+    _wait(lambda: _text(browser, "#status"), 30, "progress in the page")
+    _wait(lambda: browser.find_element("css selector", "#result").is_displayed() or _text(browser, "#error"),
+          300, "the result")
+    assert not _text(browser, "#error")
+    return sid, the_app.sessions[sid].folder
+
+
+def test_reconstruction_is_drawn_and_its_slider_filters_points(app, browser, finished):
+    from selenium.webdriver.common.keys import Keys
+
+    sid, folder = finished
+    views = [li.text for li in browser.find_elements("css selector", "#views li")]
+    assert views == sorted(os.listdir(PHOTOS))[:3]
+    assert os.path.isfile(os.path.join(folder, "result", "points.ply"))
+    browser.switch_to.frame(browser.find_element("css selector", "#viewer"))
+    first = _wait(lambda: max(_drawn(browser), 0), what="the viewer's points")
+    time.sleep(3)  # the points reach the canvas a moment after the panel
+    img = _view_pixels(browser)
+    browser.switch_to.default_content()
+    _save(browser, "app_after.png")
+    assert img.std() > 20 and _extent(img) > 0.15  # not blank: the scene's points, filling the view
+    browser.switch_to.frame(browser.find_element("css selector", "#viewer"))
+    thumb = browser.find_elements("css selector", "[role=slider]")[0]  # confidence percentile, 50 at first
+    thumb.send_keys(Keys.END)  # to 99, as a user drags it
+    after = _wait(lambda: _drawn(browser) if _drawn(browser) not in (first, -1) else 0, what="a redraw")
+    assert 0 < after < first
+    browser.switch_to.default_content()
+
+
+def test_downloads(app, finished):
+    sid, folder = finished
+    _, url = app
+    get = lambda what: urllib.request.urlopen(f"{url}/api/download?what={what}&session={sid}").read()
+    assert get("ply") == open(os.path.join(folder, "result", "points.ply"), "rb").read()
+    assert get("glb")[:4] == b"glTF"
+    names = zipfile.ZipFile(io.BytesIO(get("zip"))).namelist()
+    assert {"result/points.ply", "result/scene.glb", "result/cameras.json"} <= set(names)
+    assert {"sparse/0/cameras.bin", "sparse/0/images.bin"} <= set(zipfile.ZipFile(io.BytesIO(get("colmap"))).namelist())
+
+
+def test_viewer_of_a_saved_folder_renders_framed(browser, finished):
+    from vggt3_jax.cli.viewer import serve
+
+    _, folder = finished
+    server, view = serve(os.path.join(folder, "result"), port=0, block=False)
+    try:
+        browser.switch_to.default_content()
+        browser.get(f"http://127.0.0.1:{server.get_port()}/")
+        n = _wait(lambda: max(_drawn(browser), 0), what="the viewer's points")
+        assert n == len(view.rec.points(50.0)[0])
+        time.sleep(3)
+        img = _view_pixels(browser)
+        _save(browser, "viewer.png")
+        assert _extent(img) > 0.15  # the first view frames the scene (it used to span ~3 % of the page)
+    finally:
+        server.stop()
+
+
+@pytest.mark.slow
+def test_stopping_the_server_leaves_no_half_written_output(tmp_path):
+    out = tmp_path / "runs"
+    proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "infer.py"), "app", "--host", "0.0.0.0", "--port",
+                             "0", "--output", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()
+        port = int(re.search(r"localhost:(\d+)", line).group(1))
+        url = f"http://127.0.0.1:{port}"
+        post = lambda path, data=b"": json.load(urllib.request.urlopen(urllib.request.Request(url + path, data)))
+        sid = post("/api/session")["session"]
+        for n in sorted(os.listdir(EXAMPLE)):
+            with open(os.path.join(EXAMPLE, n), "rb") as f:
+                urllib.request.urlopen(urllib.request.Request(f"{url}/api/upload?session={sid}&name={n}", f.read(),
+                                                              method="PUT"))
+        post(f"/api/run?session={sid}", b"{}")
+        status = lambda: json.load(urllib.request.urlopen(f"{url}/api/status?session={sid}"))
+        _wait(lambda: status()["phase"].startswith("reconstructing"), 120, "the run to start")
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, stderr
+    assert "anyone who can reach this machine on the network can use the app" in stderr
+    assert "stopped: finished runs are in" in stdout
+    session = out / sid
+    assert sorted(os.listdir(session)) == ["uploads"]  # no result, no hidden temporary folder
+    assert sorted(os.listdir(session / "uploads")) == sorted(os.listdir(EXAMPLE))
