@@ -65,7 +65,7 @@ def build_mesh(spec: str | None):
     return None if spec.lower() == "none" else parallel.mesh_from_spec(spec, require_data=True)
 
 
-def make_batches(args, folders: list[str], config, mesh):
+def make_batches(args, folders: list[str], config, mesh, depth: list[bool] | None = None):
     from vggt3_jax.parallel import mesh_multiples
     from vggt3_jax.train.data import Batches
 
@@ -75,13 +75,14 @@ def make_batches(args, folders: list[str], config, mesh):
     return Batches(folders, lo, args.batch, args.seed, max_views=hi if hi != lo else None,
                    images_per_step=args.images_per_device and args.images_per_device * devices,
                    long_side=long_side, aspect_range=_range(args.aspect, "aspect", float),
-                   patch=config.patch_size, multiples=mesh_multiples(mesh))
+                   patch=config.patch_size, multiples=mesh_multiples(mesh), camera_only=args.camera_only,
+                   depth=depth)
 
 
 # The settings that change what is trained, as WORKDIR/run_config.json records them; the rest (workdir,
 # checkpoint and log cadence, data worker counts, evaluation, export) change only how it is run or watched.
 RECORDED = ("config", "data", "init", "mixer", "views", "batch", "images_per_device", "long_side", "aspect",
-            "dtype", "mesh", "lr", "warmup", "trainable", "remat", "seed", "steps")
+            "dtype", "mesh", "lr", "warmup", "trainable", "remat", "seed", "steps", "camera_only")
 
 
 def build_parser():
@@ -115,6 +116,10 @@ def build_parser():
     p.add_argument("--long-side", type=int, default=None,
                    help="resize views to this long side (default: the config's image size; 0: keep the scenes' size)")
     p.add_argument("--aspect", default="0.5:2.0", help="width/height range MIN:MAX drawn per step (1:1: square)")
+    p.add_argument("--camera-only", action="store_true",
+                   help="train scenes whose depth maps hold no valid depth (all NaN or 0) on the camera loss "
+                        "alone, as scenes without depth maps are; without it such a scene is refused (exit 2) "
+                        "before training starts. Scenes with valid depth still train every loss")
     p.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32",
                    help="compute dtype (bfloat16: bf16 matmuls, fp32 master weights, norms and heads)")
     p.add_argument("--mesh", default=None,
@@ -239,15 +244,19 @@ def _record(args, trainer, model_config, folders: list[str]):
 
 
 def _train(args) -> int:
+    from vggt3_jax.train.data import check_scenes
     from vggt3_jax.train.loop import Trainer, init_model
 
     folders = scene_folders(args.data)
+    depth = check_scenes(folders, args.camera_only)  # a scene that would teach nothing: refused at once
     mesh = build_mesh(args.mesh)
     model = init_model(args.init, args.config, args.seed, args.mixer).astype(args.dtype)
     args = resolve(args, model.config, mesh)
-    data = make_batches(args, folders, model.config, mesh)
-    for folder in data.camera_only:
-        print(f"{folder}: no depth maps: it trains the camera loss only (co-visibility from its cameras)")
+    data = make_batches(args, folders, model.config, mesh, depth)
+    for folder, scene, with_depth in zip(folders, data.scenes, depth):
+        if not with_depth:
+            why = "its depth maps hold no valid depth (--camera-only)" if scene.has_depth else "no depth maps"
+            print(f"{folder}: {why}: it trains the camera loss only (co-visibility from its cameras)")
     held_out = _held_out(args)
     trainer = Trainer(model, data, args.workdir, train_config(args), save_every=args.save_every, keep=args.keep,
                       mesh=mesh, evaluate=held_out, eval_every=args.eval_every, tensorboard=args.tensorboard,

@@ -20,9 +20,11 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import warnings
 
 import cv2
 import numpy as np
+from PIL import Image
 
 from vggt3_jax.data.images import InputError, read_image
 from vggt3_jax.data.npy import load_npy
@@ -125,13 +127,17 @@ class SceneIndex:
     def __len__(self) -> int:
         return len(self.entries)
 
-    def view(self, i: int):
-        """(image [H, W, 3] float32, depth [H, W] or None, mask [H, W] bool or None) of view i."""
+    def view(self, i: int, depth: bool = True):
+        """(image [H, W, 3] float32, depth [H, W] or None, mask [H, W] bool or None) of view i (depth
+        None without depth maps, or when not asked for: a scene trained on its cameras alone)."""
         v, where = self.entries[i], f"{self.meta_path} view {i}"
-        img = read_image(os.path.join(self.folder, v["image"]))
+        path = os.path.join(self.folder, v["image"])
+        img = read_image(path)
         if img.shape[:2] != tuple(self.hw):
             raise InputError(f"{where}: image {img.shape[1]}×{img.shape[0]} differs from view 0's size")
-        depth = _read_depth(os.path.join(self.folder, v["depth"]), v, self.hw, where) if self.has_depth else None
+        if not np.isfinite(img).all():  # a float image (TIFF 'F') can hold NaN: every loss would be NaN
+            raise InputError(f"{path}: the image has non-finite pixels (NaN or inf); expected finite values ({where})")
+        depth = self.depth(i) if depth and self.has_depth else None
         mask = None
         if self.has_mask:
             m = cv2.imread(os.path.join(self.folder, v["mask"]), cv2.IMREAD_GRAYSCALE)
@@ -140,8 +146,34 @@ class SceneIndex:
             mask = m > 0
         return img, depth, mask
 
-    def load(self) -> SceneData:
-        views = [self.view(i) for i in range(len(self))]
+    def depth(self, i: int) -> np.ndarray:
+        """View i's depth map [H, W] float32, 0 where invalid (the scene must have depth maps)."""
+        v = self.entries[i]
+        return _read_depth(os.path.join(self.folder, v["depth"]), v, self.hw, f"{self.meta_path} view {i}")
+
+    def first_with_depth(self, min_pixels: int = 0) -> int | None:
+        """The first view whose depth map has more than `min_pixels` valid pixels (None: no such view).
+        Depth maps are read one at a time until one has: a sound scene costs one file."""
+        if not self.has_depth:
+            return None
+        return next((i for i in range(len(self)) if np.count_nonzero(self.depth(i)) > min_pixels), None)
+
+    def float_images(self) -> list[int]:
+        """Views whose image file stores floats (Pillow mode F), the only kind that can hold NaN or inf:
+        found from the files' headers (nothing is decoded)."""
+        out = []
+        for i, v in enumerate(self.entries):
+            try:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+                    with Image.open(os.path.join(self.folder, v["image"])) as im:
+                        out += [i] if im.mode == "F" else []
+            except (OSError, SyntaxError, ValueError, Image.DecompressionBombError):
+                continue  # unreadable: read_image names it when the view is read
+        return out
+
+    def load(self, depth: bool = True) -> SceneData:
+        views = [self.view(i, depth) for i in range(len(self))]
         stack = lambda j: np.stack([v[j] for v in views]) if views[0][j] is not None else None  # noqa: E731
         return SceneData(self.names, stack(0), stack(1), self.K, self.extrinsic, self.depth_unit, stack(2))
 

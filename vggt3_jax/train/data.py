@@ -7,19 +7,27 @@ whose depth, warped into view j, agrees with j's depth within 5 %) is computed o
 cached next to it (`covis.npy`). Scenes without depth (cameras only, or cameras + masks) train the
 camera loss alone: their depth is zero (so no depth or point term sees them) and their co-visibility
 comes from the cameras (`camera_covisibility`).
+
+A scene that would train nothing is refused when the batches are made, before any step is compiled
+(`check_scene`): an image with non-finite pixels, or depth maps none of which holds enough valid
+depth for the losses to count it (all NaN, all 0) — unless asked to train such scenes on their cameras
+alone (`camera_only`), as scenes without depth maps are.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 
 import numpy as np
 
+from vggt3_jax.data.images import InputError
 from vggt3_jax.data.npy import load_npy
-from vggt3_jax.data.scenes import SceneData, open_scene
+from vggt3_jax.data.scenes import SceneData, SceneIndex, open_scene
 from vggt3_jax.eval.protocols import unproject
 from vggt3_jax.io.atomic import atomic_file
 from vggt3_jax.train.augment import check_shape_args, crop_box, crop_resize, sample_shape
+from vggt3_jax.train.losses import MIN_ANCHOR_PIXELS
 
 
 def covisibility(scene: SceneData, stride: int = 2, tol: float = 0.05) -> np.ndarray:
@@ -87,17 +95,46 @@ def _typical_depth(centres: np.ndarray, axes: np.ndarray) -> np.ndarray:
     return np.full(len(centres), fallback)
 
 
-def load_covis(folder: str, scene) -> np.ndarray:
-    """The scene's cached covis.npy, else computed (reading every view once: a SceneIndex is loaded)."""
+def load_covis(folder: str, scene, depth: bool = True) -> np.ndarray:
+    """The scene's cached covis.npy, else computed (reading every view once: a SceneIndex is loaded),
+    from its cameras alone unless `depth`."""
     path = os.path.join(folder, "covis.npy")
     if os.path.isfile(path):
         c = load_npy(path)
         if c.shape == (len(scene.names),) * 2:
             return c
-    c = covisibility(scene if isinstance(scene, SceneData) else scene.load())
+    if isinstance(scene, SceneData):
+        c = covisibility(scene if depth else dataclasses.replace(scene, depth=None))
+    else:
+        c = covisibility(scene.load(depth))
     with atomic_file(path, "wb") as f:
         np.save(f, c)
     return c
+
+
+def check_scene(folder: str, scene: SceneIndex, camera_only: bool = False) -> bool:
+    """Whether the scene trains its depth (False: the camera loss alone), or InputError naming it when
+    it would teach nothing: an image with non-finite pixels, or depth maps none of which has more than
+    MIN_ANCHOR_PIXELS valid (finite, > 0) pixels — refused unless `camera_only`. Its cameras were checked
+    when it was opened. Reads the images' headers (float images whole) and the depth maps one at a
+    time up to the first sound one, so a sound scene costs one depth file."""
+    for i in scene.float_images():
+        scene.view(i, depth=False)  # names the file if it holds NaN or inf
+    if not scene.has_depth:
+        return False
+    if scene.first_with_depth(MIN_ANCHOR_PIXELS) is not None:
+        return True
+    if camera_only:
+        return False
+    raise InputError(f"{folder}: none of its {len(scene)} depth maps has more than {MIN_ANCHOR_PIXELS} valid "
+                     "pixels (finite, > 0), so every loss would be 0 and training would learn nothing from it; "
+                     "fix its depth maps, leave the scene out, or train it on its cameras alone "
+                     "(train.py --camera-only)")
+
+
+def check_scenes(folders: list[str], camera_only: bool = False) -> list[bool]:
+    """`check_scene` of every folder: per scene, whether it trains its depth."""
+    return [check_scene(f, open_scene(f), camera_only) for f in folders]
 
 
 def pick_views(covis: np.ndarray, n: int, rng, threshold: float = 0.3) -> list[int]:
@@ -127,18 +164,23 @@ class Batches:
     long_side: resize to this long side with a per-step aspect ratio from `aspect_range` (w/h) and a
     random crop per view; None keeps the scenes' own size (they must then share it).
     multiples: (b, s) are rounded down to multiples of these, the mesh's (data, views) sizes.
+    camera_only: scenes whose depth maps hold no valid depth train the camera loss alone (else they are
+    refused: `check_scene`); depth: per scene whether it trains its depth, when `check_scenes` ran already.
     """
 
     def __init__(self, folders: list[str], views: int, batch: int = 1, seed: int = 0, jitter: float = 0.1, *,
                  max_views: int | None = None, images_per_step: int | None = None, long_side: int | None = None,
-                 aspect_range: tuple[float, float] = (0.5, 2.0), patch: int = 14, multiples: tuple[int, int] = (1, 1)):
+                 aspect_range: tuple[float, float] = (0.5, 2.0), patch: int = 14, multiples: tuple[int, int] = (1, 1),
+                 camera_only: bool = False, depth: list[bool] | None = None):
         if not folders:
             raise ValueError("no training scenes")
         if views < 1 or (max_views is not None and max_views < views):
             raise ValueError(f"views: need 1 <= views <= max_views, got {views}, {max_views}")
         self.scenes = [open_scene(f) for f in folders]  # views are read when a batch draws them
-        self.covis = [load_covis(f, s) for f, s in zip(folders, self.scenes)]
-        self.camera_only = [f for f, sc in zip(folders, self.scenes) if not sc.has_depth]  # camera loss alone
+        self.depth = list(depth) if depth is not None else [check_scene(f, sc, camera_only)
+                                                              for f, sc in zip(folders, self.scenes)]
+        self.covis = [load_covis(f, s, d) for f, s, d in zip(folders, self.scenes, self.depth)]
+        self.camera_only = [f for f, d in zip(folders, self.depth) if not d]  # the camera loss alone
         self.views, self.batch, self.seed, self.jitter = views, batch, seed, jitter
         self.max_views, self.images_per_step, self.long_side = max_views, images_per_step, long_side
         self.aspect_range, self.patch, self.multiples = tuple(aspect_range), patch, tuple(multiples)
@@ -184,14 +226,15 @@ class Batches:
         mask[: len(idx)] = 1
         idx = idx + [idx[0]] * (s - len(idx))  # pad short scenes (masked)
         picked = list(range(s))[cols]
-        views = [self._view(sc, idx[v], np.random.default_rng([self.seed, step, c, v]), hw) for v in picked]
+        views = [self._view(sc, idx[v], np.random.default_rng([self.seed, step, c, v]), hw, self.depth[k])
+                 for v in picked]
         out = {key: np.stack([v[j] for v in views]) for j, key in enumerate(("images", "depth", "valid", "intrinsic"))}
         out["images"] = np.moveaxis(out["images"], -1, 1)
         ext = sc.extrinsic[[idx[v] for v in picked]].astype(np.float32)
         return dict(out, extrinsic=ext, view_mask=mask[cols])
 
-    def _view(self, sc, i: int, rng, hw):
-        img, depth, valid = sc.view(i)
+    def _view(self, sc, i: int, rng, hw, with_depth: bool):
+        img, depth, valid = sc.view(i, with_depth)
         valid = (np.ones(img.shape[:2], bool) if depth is None else depth > 0) & (True if valid is None else valid)
         depth = np.zeros(img.shape[:2], np.float32) if depth is None else depth  # camera loss only
         K = sc.K[i]

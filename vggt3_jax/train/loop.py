@@ -9,6 +9,7 @@ import json
 import math
 import os
 import time
+import warnings
 
 import grain
 import jax
@@ -32,6 +33,30 @@ from vggt3_jax.train.step import TrainConfig, schedule, shared_step, split
 
 class NonFiniteLoss(RuntimeError):
     pass
+
+
+class DamagedCheckpoint(ValueError):
+    """No checkpoint step of a run could be restored (each named with what failed)."""
+
+
+class _Unreadable(Exception):
+    """Checkpoint `step` could not be restored: its item folder `path` and the innermost error."""
+
+    def __init__(self, step: int, path: str, error: BaseException):
+        while error.__cause__ is not None or error.__context__ is not None:  # the innermost says most
+            error = error.__cause__ or error.__context__
+        text = (str(error).strip().splitlines() or [""])[0].split(" [tensorstore_spec")[0]
+        self.step = step
+        super().__init__(f"{path}: damaged checkpoint step {step} ({type(error).__name__}: {text[:300]})")
+
+
+def _free_name(path: str) -> str:
+    """`path`, or path-2, path-3, ... if taken (a step damaged twice keeps both)."""
+    out, k = path, 1
+    while os.path.exists(out):
+        k += 1
+        out = f"{path}-{k}"
+    return out
 
 
 def init_model(init: str, config, seed: int = 0, mixer: str = "ttt") -> Model:
@@ -93,33 +118,73 @@ class Trainer:
         return {"train": self.train, "opt_state": self.opt_state}
 
     def restore(self, step: int | None = None) -> bool:
-        """Resume from the latest (or a given) checkpoint: parameters, optimizer state, step and the data
-        iterator where it stopped (a different worker count restarts the pipeline at the step instead:
-        the same batches, as each is a function of the step)."""
-        latest = self.ckpt.latest_step() if step is None else step
-        if latest is None:
+        """Resume from the newest intact (or a given) checkpoint: parameters, optimizer state, step and the
+        data iterator where it stopped (a different worker count restarts the pipeline at the step instead:
+        the same batches, as each is a function of the step).
+
+        A newer step that cannot be restored (a truncated or corrupt file) is named in one warning line
+        and moved aside to STEP.damaged beside the others (kept, never deleted; orbax no longer counts
+        it, so the next save of that step number is a new folder); none intact: DamagedCheckpoint."""
+        steps = sorted(self.ckpt.all_steps(), reverse=True) if step is None else [step]
+        if not steps:
             return False
-        meta = self.ckpt.restore(latest, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
-        data = meta.get("data")
-        resumable = data is not None and data["workers"] == self.workers
-        self._open_data(data["start"] if resumable else int(meta["step"]))
-        # restored where the live state is (replicated over the mesh), so the next step reuses the program
-        abstract = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=a.sharding),
-                                self._state())
-        items = dict(state=ocp.args.StandardRestore(abstract))
-        if resumable:
-            items["data"] = grain.checkpoint.CheckpointRestore(self._it)
-        got = self.ckpt.restore(latest, args=ocp.args.Composite(**items))
-        self.train, self.opt_state = got.state["train"], got.state["opt_state"]
-        self.step = int(meta["step"])
-        if data is not None and not resumable and jax.process_index() == 0:
-            print(f"data workers {data['workers']} -> {self.workers}: the input pipeline restarts at step {self.step}")
+        failed = []
+        for s in steps:
+            try:
+                self._restore_step(s)
+                break
+            except _Unreadable as e:
+                failed.append(e)
+        else:
+            self._close_data()  # the pipeline opened for the last try (its workers) goes now
+            raise DamagedCheckpoint(f"{self.ckpt.directory}: no checkpoint step could be restored: "
+                                    + "; ".join(map(str, failed)) + "; the step folders are left as they are")
+        self._set_aside(failed)
         if os.path.isfile(self.metrics_path):  # drop log lines of steps after the checkpoint (a killed run)
             with open(self.metrics_path) as f:
                 lines = [ln for ln in f if ln.strip() and json.loads(ln)["step"] <= self.step]
             with atomic_file(self.metrics_path) as f:
                 f.writelines(lines)
         return True
+
+    def _restore_step(self, step: int):
+        """Restore checkpoint `step` into the trainer, item by item (so a failure names the item)."""
+        meta = self._restore_item(step, "meta", ocp.args.JsonRestore())
+        data = meta.get("data")
+        resumable = data is not None and data["workers"] == self.workers
+        self._open_data(data["start"] if resumable else int(meta["step"]))
+        # restored where the live state is (replicated over the mesh), so the next step reuses the program
+        abstract = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=a.sharding),
+                                self._state())
+        state = self._restore_item(step, "state", ocp.args.StandardRestore(abstract))
+        if resumable:
+            self._restore_item(step, "data", grain.checkpoint.CheckpointRestore(self._it))
+        self.train, self.opt_state = state["train"], state["opt_state"]
+        self.step = int(meta["step"])
+        if data is not None and not resumable and jax.process_index() == 0:
+            print(f"data workers {data['workers']} -> {self.workers}: the input pipeline restarts at step {self.step}")
+
+    def _restore_item(self, step: int, name: str, arg):
+        try:
+            return getattr(self.ckpt.restore(step, args=ocp.args.Composite(**{name: arg})), name)
+        except Exception as e:  # what a damaged file raises varies: JSON, tensorstore, ValueError, OSError
+            raise_if_interrupted()  # an interrupt some library turned into its own error is an interrupt
+            raise _Unreadable(step, os.path.join(str(self.ckpt.directory), str(step), name), e) from e
+
+    def _set_aside(self, failed: list):
+        """Move the damaged steps newer than the one restored aside (the lead process; the others wait)."""
+        if not failed:
+            return
+        lead = jax.process_index() == 0
+        for bad in failed:
+            folder = os.path.join(str(self.ckpt.directory), str(bad.step))
+            kept = _free_name(folder + ".damaged")
+            if lead:
+                os.replace(folder, kept)
+                warnings.warn(f"{bad}: resuming from step {self.step}; the damaged step is kept as {kept}",
+                              stacklevel=3)
+        parallel.barrier("train-damaged-steps-set-aside")
+        self.ckpt.reload()
 
     def save(self, force: bool = False):
         if not self.save_every:

@@ -11,6 +11,10 @@ import jax.numpy as jnp
 
 from vggt3_jax.ops.geometry import extri_intri_to_pose_encoding
 
+# A collection's camera loss counts only if its first view has more valid depth pixels than this (the
+# official rule); a scene none of whose views has that many trains no camera loss from its depth.
+MIN_ANCHOR_PIXELS = 100
+
 
 def normalize_gt(extrinsic, depth, intrinsic, valid):
     """Cameras to the first camera's frame and scene scale to a mean point distance of 1.
@@ -133,7 +137,8 @@ def total_loss(preds: dict, batch: dict, weights=(5.0, 1.0, 1.0)):
     hw = batch["images"].shape[-2:]
     ext, depth, world = normalize_gt(batch["extrinsic"], batch["depth"], batch["intrinsic"], batch["valid"])
     valid = batch["valid"] & (depth > 0)
-    view_valid = (batch["view_mask"] > 0) & (jnp.sum(batch["valid"][:, :1], axis=(1, 2, 3)) > 100)[:, None]
+    anchored = jnp.sum(batch["valid"][:, :1], axis=(1, 2, 3)) > MIN_ANCHOR_PIXELS
+    view_valid = (batch["view_mask"] > 0) & anchored[:, None]
     terms = {}
     cam, parts = camera_loss(preds["pose_enc_list"], ext, batch["intrinsic"], hw, view_valid)
     terms.update({"camera": cam, **{f"camera_{k}": v for k, v in parts.items()}})

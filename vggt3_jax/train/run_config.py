@@ -25,6 +25,7 @@ from vggt3_jax.io.atomic import write_json
 FILE = "run_config.json"
 FORMAT = 1
 GROWABLE = ("args.steps", "train.steps")  # keys that may increase on a resume without --override-config
+ADDED = {"args.camera_only": False}  # settings recorded since: a file from before stands for this value
 
 
 class ConfigChanged(ValueError):
@@ -69,6 +70,9 @@ def differences(old: dict, new: dict) -> list[tuple[str, object, object]]:
     """(key, old, new) for every dotted key whose value differs, "changes" (the history) left out."""
     a = flatten({k: v for k, v in old.items() if k != "changes"})
     b = flatten({k: v for k, v in new.items() if k != "changes"})
+    for k, v in ADDED.items():  # a file from before the setting was recorded: the value it stood for
+        if k in b:
+            a.setdefault(k, v)
     return [(k, a.get(k, _ABSENT), b.get(k, _ABSENT)) for k in sorted(a.keys() | b.keys())
             if a.get(k, _ABSENT) != b.get(k, _ABSENT)]
 
