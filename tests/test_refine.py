@@ -1,10 +1,13 @@
-"""Bundle adjustment and known intrinsics: the pieces alone, and the whole refinement on a posed synthetic
-scene whose cameras were perturbed (it must bring them back, and drop an unmatchable view by name)."""
+"""Refinement (pycolmap) and known intrinsics on a posed synthetic scene SIFT can match (tests/ba_scene.py):
+from a random start (the mapper path), from a perturbed one (the BA path), with given poses held fixed and
+one shared camera, from a track head's tracks, and where nothing matches or pycolmap fails (the predicted
+cameras kept, the views named, no abort)."""
 
 import json
 
 import numpy as np
 import pytest
+from ba_scene import textured_scene
 from scipy.spatial.transform import Rotation
 
 from vggt3_jax.data.images import Frame, InputError
@@ -12,7 +15,8 @@ from vggt3_jax.data.preprocess import intrinsics_to_original
 from vggt3_jax.data.synthetic import make_scene
 from vggt3_jax.eval.metrics import relative_pose_errors
 from vggt3_jax.reconstruction import Reconstruction
-from vggt3_jax.reconstruction.ba import matching, refine
+from vggt3_jax.reconstruction.ba import geometry as matching
+from vggt3_jax.reconstruction.ba import refine
 from vggt3_jax.reconstruction.intrinsics import from_focal, read_intrinsics
 
 FRAME = Frame("a.png", "<array>", (480, 640), (3.0, -5.0), (640 / 70, 480 / 56))
@@ -48,30 +52,96 @@ def _rot_errors(a, b):
     return relative_pose_errors(np.asarray(a, np.float64), np.asarray(b, np.float64))[0]
 
 
+def _rot_errors(a, b):
+    """Rotation errors (deg) of every pair's relative pose: the frame (gauge) does not enter."""
+    return relative_pose_errors(np.asarray(a, np.float64), np.asarray(b, np.float64))[0]
+
+
+def _view_rot_errors(a, b):
+    """Each view's rotation error (deg) after the one rotation that best maps frame a onto frame b."""
+    m = sum(rb.T @ ra for ra, rb in zip(np.asarray(a)[:, :, :3], np.asarray(b)[:, :, :3]))
+    u, _, vt = np.linalg.svd(m)
+    align = u @ np.diag([1, 1, np.linalg.det(u @ vt)]) @ vt  # b-world from a-world rotation, transposed
+    return np.array([Rotation.from_matrix(ra @ align.T @ rb.T).magnitude() for ra, rb in
+                     zip(np.asarray(a, np.float64)[:, :, :3], np.asarray(b, np.float64)[:, :, :3])]) * 180 / np.pi
+
+
 @pytest.fixture(scope="module")
 def scene():
-    return make_scene(3, 20, (240, 240))  # neighbours 18° apart: 20-50 verified matches per pair
+    return textured_scene(3, 24, (256, 256))  # neighbours 9° apart, ~100 of 276 pairs verified
 
 
-def test_bundle_adjustment_recovers_perturbed_cameras(scene):
+def _random_start(sc, seed=0):
+    rng = np.random.default_rng(seed)
+    rots = Rotation.random(len(sc.extrinsic), random_state=seed).as_matrix()
+    return np.concatenate([rots, rng.normal(size=(len(rots), 3, 1))], 2)
+
+
+@pytest.mark.slow
+def test_random_start_registers_by_the_mapper(scene):
+    """Issue 24's bar: from cameras with random rotations, >= 95 % of the views register with < 1° error."""
+    start = _random_start(scene)
+    out = _rec(scene, start).refine()
+    rep = out.refine_report
+    assert rep.path == "mapper" and rep.criterion["agreeing_pairs"] < 0.5 and rep.error is None
+    assert rep.pairs_matched == 276 and rep.pairs_verified > 50 and rep.tracks > 1000
+    idx = [int(n[1:-4]) for n in rep.refined]
+    err = _view_rot_errors(out.extrinsic[idx], scene.extrinsic[idx])
+    assert len(idx) >= 0.95 * 24 and err.max() < 1.0, (len(idx), err)
+    assert "COLMAP's incremental mapper" in rep.lines()[0] and "agree with the predicted" in rep.lines()[0]
+    assert rep.reproj_after_px < 0.5 and not rep.reproj_before_px < 5  # the random cameras explain nothing
+    for n in rep.dropped:  # unregistered views keep their (random) predicted cameras
+        np.testing.assert_array_equal(out.extrinsic[int(n[1:-4])], start[int(n[1:-4])].astype(np.float32))
+
+
+def test_bundle_adjustment_from_a_close_start(scene):
+    """A start 3° off: the prediction agrees with the verified pairs, BA refines it in its own frame and
+    scale; a blank view (nothing to match) is named and keeps its camera."""
     start = _perturb(scene.extrinsic, 3.0)
     rec = _rec(scene, start, extra_blank_view=True)
     out = rec.refine(intrinsics=scene.K[0].astype(np.float64))
-    report = out.refine_report
-    assert "v20.png" in report.dropped and len(report.refined) >= 8  # the blank view is named, kept as given
-    np.testing.assert_array_equal(out.extrinsic[20], rec.extrinsic[20])
-    idx = [int(n[1:-4]) for n in report.refined]
+    rep = out.refine_report
+    assert rep.path.startswith("BA") and rep.criterion["agreeing_pairs"] >= 0.5, rep.lines()
+    assert "v24.png" in rep.dropped and len(rep.refined) >= 22 and rep.inliers["v24.png"] == 0
+    np.testing.assert_array_equal(out.extrinsic[24], rec.extrinsic[24])
+    idx = [int(n[1:-4]) for n in rep.refined]
     before = _rot_errors(start[idx], scene.extrinsic[idx]).mean()
     after = _rot_errors(out.extrinsic[idx], scene.extrinsic[idx]).mean()
-    assert before > 1.0 and after < 0.2 * before, (before, after)
-    assert report.reproj_after_px < 1.0 < report.reproj_before_px
-    assert min(report.inliers[n] for n in report.refined) >= 16 and report.inliers["v20.png"] == 0
-    assert f"{len(idx)} views refined" in report.lines()[0] and "v20.png" in report.lines()[1]
-    # outputs that depend on the cameras follow them
-    np.testing.assert_allclose(out.predictions["world_points_from_depth"][1],
+    assert before > 1.0 and after < 0.1 * before, (before, after)
+    assert rep.reproj_after_px < 0.5 < 2 < rep.reproj_before_px
+    centres = lambda e: np.einsum("sji,sj->si", e[:, :, :3], -e[:, :, 3])  # noqa: E731
+    assert np.abs(centres(out.extrinsic[idx]) - centres(scene.extrinsic[idx])).max() < 0.1
+    assert f"{len(idx)} of 25 views registered" in rep.lines()[0] and "v24.png" in rep.lines()[-1]
+    np.testing.assert_allclose(out.predictions["world_points_from_depth"][1],  # outputs follow the cameras
                                np.asarray(refine.with_cameras(out, out.extrinsic, out.intrinsic)
                                           .predictions["world_points_from_depth"][1]), atol=1e-5)
-    json.dumps(report.to_json(), allow_nan=False)
+    json.dumps(rep.to_json(), allow_nan=False)
+
+
+@pytest.mark.slow
+def test_fixed_poses_and_one_shared_camera(scene):
+    """Three views' true poses given and held fixed, one SIMPLE_RADIAL camera for all: those poses come
+    back exactly, the others land in their frame (the true one), every view has the same camera."""
+    start = _perturb(scene.extrinsic, 3.0, seed=2)
+    given = {v: scene.extrinsic[v] for v in (0, 8, 16)}
+    out = _rec(scene, start).refine(fixed_poses=given, shared_camera=True, camera_model="SIMPLE_RADIAL")
+    rep = out.refine_report
+    for v, pose in given.items():
+        np.testing.assert_array_equal(out.extrinsic[v], pose.astype(np.float32))
+    idx = [int(n[1:-4]) for n in rep.refined]
+    assert len(idx) >= 22
+    err = _view_rot_errors(out.extrinsic[idx], scene.extrinsic[idx])  # the frame is the given poses' one
+    R = out.extrinsic[idx][:, :, :3].astype(np.float64)
+    absolute = [Rotation.from_matrix(r @ g[:, :3].T).magnitude() * 180 / np.pi for r, g in zip(R, scene.extrinsic[idx])]
+    assert err.max() < 0.3 and max(absolute) < 0.3, (err, absolute)
+    assert len({json.dumps(c) for c in rep.cameras.values()}) == 1
+    assert next(iter(rep.cameras.values()))["model"] == "SIMPLE_RADIAL"
+    np.testing.assert_allclose(out.intrinsic[idx], np.broadcast_to(out.intrinsic[idx[0]], (len(idx), 3, 3)))
+    np.testing.assert_allclose(out.intrinsic[0, 0, 0], scene.K[0, 0, 0], rtol=0.02)
+    with pytest.raises(ValueError, match="fixed_poses must map view indices"):
+        _rec(scene, start).refine(fixed_poses={30: scene.extrinsic[0]})
+    with pytest.raises(ValueError, match="camera_model must be one of PINHOLE, SIMPLE_RADIAL, OPENCV"):
+        _rec(scene, start).refine(camera_model="FISHEYE")
 
 
 def _true_tracker(sc):
@@ -97,55 +167,87 @@ def _true_tracker(sc):
     return tracker
 
 
-def test_bundle_adjustment_from_tracks(scene):
+def test_refinement_from_tracks(scene):
     """Track-head correspondences (here a perfect head's) through the whole refinement, with original
     images twice the model's size: the pixel conventions and the model -> original mapping must hold."""
     start = _perturb(scene.extrinsic, 3.0, seed=1)
     rec = _rec(scene, start, scale=2.0)
     tracker = _true_tracker(scene)
     out = rec.refine(intrinsics=intrinsics_to_original(scene.K[0], rec.frames[0]), tracker=tracker, track_queries=4)
-    report = out.refine_report
-    assert tracker.calls == [0, 6, 13, 19] and report.source == "track head" and "(track head)" in report.lines()[0]
-    assert len(report.refined) == 20 and report.reproj_after_px < 0.01 and report.reproj_before_px > 1.0
-    before = _rot_errors(start, scene.extrinsic).mean()
-    after = _rot_errors(out.extrinsic, scene.extrinsic).mean()
-    assert before > 1.0 and after < 0.1 * before, (before, after)
+    rep = out.refine_report
+    assert tracker.calls == [0, 8, 15, 23] and rep.source == "track head" and "(track head)" in rep.lines()[1]
+    assert len(rep.refined) >= 23 and rep.reproj_after_px < 0.05 and rep.reproj_before_px > 1.0
+    idx = [int(n[1:-4]) for n in rep.refined]
+    before = _rot_errors(start[idx], scene.extrinsic[idx]).mean()
+    after = _rot_errors(out.extrinsic[idx], scene.extrinsic[idx]).mean()
+    assert before > 1.0 and after < 0.05 * before, (before, after)
 
 
-def test_track_correspondences_drop_what_the_geometry_refutes(scene):
-    """A head that sees everything everywhere (random tracks, vis = 1) yields no track at all: the
-    predicted geometry and the epipolar check refute every observation but the query's own."""
+def test_track_correspondences_verified_by_pycolmap(scene):
+    """A head that sees everything everywhere (random tracks, vis = 1): nothing registers from its matches
+    and the predicted cameras stay; a perfect head's matches pair every view with a query view."""
     from vggt3_jax.reconstruction.ba import tracks
 
     rec = _rec(scene, scene.extrinsic)
     rng = np.random.default_rng(0)
-    noise = lambda q, xy: (rng.uniform(0, 239, (20, len(xy), 2)), np.ones((20, len(xy))))  # noqa: E731
-    _, kps_m, found = tracks.correspondences(rec, noise, queries=2, max_points=200, thresh_px=24, epipolar_px=1)
-    assert len(found) < 5 and sum(map(len, kps_m)) < 10
-    _, kps_m, found = tracks.correspondences(rec, _true_tracker(scene), queries=2, max_points=200, thresh_px=24,
-                                             epipolar_px=1)
-    assert len(found) > 200 and all(len(t) >= 2 and len({v for v, _ in t}) == len(t) for t in found)
+    noise = lambda q, xy: (rng.uniform(0, 255, (24, len(xy), 2)), np.ones((24, len(xy))))  # noqa: E731
+    out = rec.refine(tracker=noise, track_queries=2, track_points=200)
+    assert out.refine_report.refined == [] and out.refine_report.source == "track head"
+    np.testing.assert_array_equal(out.extrinsic, rec.extrinsic)
+    kps, matches = tracks.correspondences(rec, _true_tracker(scene), queries=2, max_points=200)
+    assert len(kps) == 24 and all(0 in pair or 23 in pair for pair in matches) and len(matches) > 20
+    assert all(m[:, 0].max() < len(kps[i]) and m[:, 1].max() < len(kps[j]) for (i, j), m in matches.items())
 
 
-def test_refine_without_matches_keeps_the_prediction(scene):
+def test_refine_without_matches_or_with_pycolmap_failing_keeps_the_prediction(scene, monkeypatch):
     rec = _rec(scene, scene.extrinsic)
-    blank = dict(rec.predictions, images=np.full_like(rec.predictions["images"], 0.5))
-    out = Reconstruction(blank, rec.frames).refine()
-    assert out.refine_report.refined == [] and len(out.refine_report.dropped) == 20
-    assert "kept" in out.refine_report.lines()[0]
+    blank = Reconstruction(dict(rec.predictions, images=np.full_like(rec.predictions["images"], 0.5)), rec.frames)
+    out = blank.refine()
+    assert out.refine_report.refined == [] and len(out.refine_report.dropped) == 24
+    assert "the predicted cameras are kept" in out.refine_report.lines()[0]
     np.testing.assert_array_equal(out.extrinsic, rec.extrinsic)
     json.dumps(out.refine_report.to_json(), allow_nan=False)  # NaN errors become null
 
+    def broken(*a, **k):
+        raise RuntimeError("simulated pycolmap failure")
+
+    monkeypatch.setattr(refine.database, "extract", broken)
+    out = rec.refine()
+    assert out.refine_report.error == "RuntimeError: simulated pycolmap failure"
+    assert "pycolmap failed (RuntimeError: simulated pycolmap failure)" in out.refine_report.lines()[0]
+    assert len(out.refine_report.dropped) == 24
+    np.testing.assert_array_equal(out.extrinsic, rec.extrinsic)
+
 
 def test_align_undoes_a_similarity():
+    import pycolmap
+
+    from vggt3_jax.reconstruction.ba import solve
+
     ext = _perturb(make_scene(0, 5, (70, 70)).extrinsic, 10.0)
-    sim_rot = Rotation.from_rotvec([0.2, -0.4, 0.1]).as_matrix()
-    moved = ext.copy()  # the same cameras in a world rotated, scaled by 3 and shifted
+    sim = pycolmap.Sim3d(3.0, pycolmap.Rotation3d(Rotation.from_rotvec([0.2, -0.4, 0.1]).as_matrix()), [1, 2, 3])
+    model = pycolmap.Reconstruction()
+    model.add_camera_with_trivial_rig(pycolmap.Camera(model="PINHOLE", width=70, height=70,
+                                                      params=[60, 60, 35, 35], camera_id=1))
     for i, e in enumerate(ext):
-        c = -e[:, :3].T @ e[:, 3]
-        rot = e[:, :3] @ sim_rot.T
-        moved[i] = np.concatenate([rot, (-rot @ (3 * sim_rot @ c + [1, 2, 3]))[:, None]], 1)
-    np.testing.assert_allclose(refine._align(ext, moved, list(range(5))), ext, atol=1e-9)
+        model.add_image_with_trivial_frame(pycolmap.Image(name=f"{i:06d}.png", camera_id=1, image_id=i + 1),
+                                           pycolmap.Rigid3d(e))
+    model.transform(sim)  # the same cameras in a world rotated, scaled by 3 and shifted
+    assert abs(solve.align(model, dict(enumerate(ext))) - 1 / 3) < 1e-9
+    for i, e in enumerate(ext):
+        np.testing.assert_allclose(model.images[i + 1].cam_from_world().matrix(), e, atol=1e-9)
+
+
+def test_pairs_from_the_predicted_overlap(scene):
+    """Many views: each view's best partners by predicted overlap plus its input-order neighbours."""
+    rec = _rec(scene, scene.extrinsic)
+    p = rec.predictions
+    pairs = matching.overlapping_pairs(rec.depth.astype(np.float64), p["intrinsic"].astype(np.float64),
+                                       p["extrinsic"].astype(np.float64), rec._inside_original(), 3,
+                                       exhaustive_up_to=10)
+    assert {(i, i + 1) for i in range(23)} <= set(pairs) and len(pairs) < 276 // 2
+    assert (0, 23) not in pairs  # the ends of the 216° arc do not overlap
+    assert len(matching.overlapping_pairs(rec.depth, p["intrinsic"], p["extrinsic"], rec._inside_original(), 3)) == 276
 
 
 def test_intrinsics_between_model_and_original_pixels(scene):
@@ -157,23 +259,7 @@ def test_intrinsics_between_model_and_original_pixels(scene):
     np.testing.assert_allclose(matching.to_model(orig_xy, FRAME), model_xy)  # one point, both pixel grids
     rec = _rec(scene, scene.extrinsic)
     known = np.array([[150.0, 0, 119.0], [0, 152.0, 121.0], [0, 0, 1]])
-    np.testing.assert_allclose(rec.with_intrinsics(known).intrinsic_original, [known] * 20, rtol=1e-6)  # as given
-
-
-def test_triangulate_and_tracks():
-    sc = make_scene(1, 3, (70, 70))
-    X = np.array([0.1, 0.2, 0.3])
-    obs = [matching.project(k, e, X[None])[0][0] for k, e in zip(sc.K, sc.extrinsic)]
-    xyz, err = matching.triangulate(sc.K, sc.extrinsic, obs, [0, 1, 2])
-    np.testing.assert_allclose(xyz, X, atol=1e-9) and err < 1e-6
-    tracks = matching.build_tracks({(0, 1): np.array([[0, 5], [1, 6]]), (1, 2): np.array([[5, 9]]),
-                                    (0, 2): np.array([[1, 7]]), (2, 3): np.array([[7, 2], [8, 2]])})
-    assert [(0, 0), (1, 5), (2, 9)] in tracks
-    assert all(len({v for v, _ in t}) == len(t) for t in tracks)  # 1-6, 1-7, 7-2 and 8-2 join two keypoints of view 2
-    assert len(tracks) == 1
-    linked = [[(0, 1), (1, 2)], [(2, 0), (3, 4)], [(1, 3), (0, 9)]]
-    assert matching.largest_component(linked, [0, 1, 2, 3], min_shared=2) == [0, 1]  # 0-1 share two tracks
-    assert matching.largest_component(linked, [0, 1, 2, 3], min_shared=3) == []  # nothing is linked strongly
+    np.testing.assert_allclose(rec.with_intrinsics(known).intrinsic_original, [known] * 24, rtol=1e-6)  # as given
 
 
 def test_intrinsics_files(tmp_path):

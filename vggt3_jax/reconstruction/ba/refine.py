@@ -1,157 +1,41 @@
-"""Bundle adjustment of a reconstruction's cameras (pycolmap), from correspondences checked against the
-predicted geometry.
+"""Refined cameras for a reconstruction, by pycolmap: never worse than COLMAP alone on the same photos.
 
-Correspondences (vggt3_jax.reconstruction.ba.matching): SIFT features matched across the views to compare, kept where
-a RANSAC epipolar geometry and the predicted depth agree; tracks join the matches across views. With a
-model that has a track head, its tracks replace SIFT (vggt3_jax.reconstruction.ba.tracks), checked the same way. The
-largest group of views connected by tracks is adjusted; each 3-D point starts triangulated from the
-predicted cameras (or, for narrow baselines, lifted with the predicted depth). pycolmap's bundle
-adjustment (Cauchy loss, gauge fixed by two cameras) refines poses, focal lengths (unless fixed) and
-points; observations that still reproject badly are removed and it runs again. A view left with too
-few inliers keeps its predicted camera and is named in the report: one hard view never aborts the run.
-Features and bundle adjustment use the original images (the model sees at most 518 px); the refined
-focal lengths are returned at the model-input resolution.
+1. Correspondences (`database`): pycolmap's SIFT on the original images, matched over every view pair
+   (up to `exhaustive_up_to` views; beyond, each view's best partners by the predicted overlap plus its
+   neighbours in input order) and verified (RANSAC, relative poses), in a temporary COLMAP database whose
+   cameras start from the predicted (or known) intrinsics. With a track head (VGGT-1B), its tracks are
+   the matches instead (`tracks`), verified the same way.
+2. The criterion: the share of verified view pairs whose relative rotation the prediction agrees with
+   within `agree_deg` (10°). At least `agree_min` (50 %): **BA** — COLMAP's point triangulator builds the
+   tracks from the predicted poses of the agreeing views, pycolmap's bundle adjustment (Cauchy loss)
+   refines poses, focal lengths (unless fixed) and points, observations reprojecting worse than
+   `max_reproj_px` go and it runs again; views still missing are then registered by COLMAP's incremental
+   mapper continuing from that model (**BA + mapper**). Below: **mapper** — COLMAP's incremental mapper
+   from scratch (its largest model), its cameras starting from the prediction's intrinsics.
+3. The result is brought into the prediction's frame and scale by a robust Sim(3) from its camera centres
+   to the predicted ones (LO-RANSAC), so depth maps (in the prediction's units) and every export stay
+   consistent; with `fixed_poses`, into the frame of those poses, which are held fixed in bundle adjustment.
+   Views neither path registers keep their predicted cameras and are named in the report. A pycolmap
+   failure never aborts: the predicted cameras are kept and the report says why.
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import os
-import sys
+import tempfile
+import time
 
 import numpy as np
 
 from vggt3_jax.data.preprocess import intrinsics_to_model, intrinsics_to_original
 from vggt3_jax.ops.geometry import extri_intri_to_pose_encoding, unproject_depth_map_to_point_map
-from vggt3_jax.reconstruction.ba.matching import correspondences, largest_component, lift, project, triangulate
-from vggt3_jax.reconstruction.ba.tracks import correspondences as tracked
+from vggt3_jax.reconstruction.ba import database, solve
+from vggt3_jax.reconstruction.ba import tracks as track_head
+from vggt3_jax.reconstruction.ba.geometry import overlapping_pairs
+from vggt3_jax.reconstruction.ba.report import RefineReport
 
-
-@dataclasses.dataclass
-class RefineReport:
-    refined: list  # view names whose cameras bundle adjustment refined
-    dropped: list  # view names left with too few inliers (their predicted cameras are kept)
-    inliers: dict  # name -> observations that survived the final filter
-    tracks: int
-    reproj_before_px: float  # mean reprojection error of the kept observations, predicted cameras
-    reproj_after_px: float  # the same observations after bundle adjustment
-    source: str = "SIFT"  # where the correspondences came from: "SIFT" or "track head"
-
-    def to_json(self) -> dict:
-        nan_free = lambda x: None if isinstance(x, float) and not np.isfinite(x) else x  # noqa: E731
-        return {k: nan_free(v) for k, v in dataclasses.asdict(self).items()}
-
-    def lines(self) -> list[str]:
-        if not self.refined:
-            return ["bundle adjustment: no view had enough matches consistent with the predicted geometry; "
-                    "the predicted cameras are kept"]
-        out = [f"bundle adjustment: {len(self.refined)} views refined, {self.tracks} tracks ({self.source}), "
-               f"mean reprojection error {self.reproj_before_px:.2f} px -> {self.reproj_after_px:.2f} px"]
-        if self.dropped:
-            out.append(f"  kept the predicted camera (too few inliers) for: {', '.join(self.dropped)}")
-        return out
-
-
-def _colmap_model(names, sizes_hw, K, ext, kps, tracks, points, colors, views):
-    import pycolmap
-
-    rec = pycolmap.Reconstruction()
-    for i in views:
-        cam = pycolmap.Camera(model="PINHOLE", width=int(sizes_hw[i][1]), height=int(sizes_hw[i][0]),
-                              params=[K[i, 0, 0], K[i, 1, 1], K[i, 0, 2], K[i, 1, 2]], camera_id=i + 1)
-        rec.add_camera_with_trivial_rig(cam)
-        image = pycolmap.Image(name=names[i], keypoints=kps[i], camera_id=i + 1, image_id=i + 1)
-        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(ext[i][:, :3]), ext[i][:, 3]))
-    ids = []
-    for track, xyz, rgb in zip(tracks, points, colors):
-        tr = pycolmap.Track()
-        for v, k in track:
-            tr.add_element(v + 1, k)
-        ids.append(rec.add_point3D(np.asarray(xyz, np.float64), tr, np.asarray(rgb, np.uint8)))
-    return rec, ids
-
-
-def _observations(rec):
-    """(image_id, point2D index, point3D id, reprojection error px) of every observation."""
-    out = []
-    for pid, pt in rec.points3D.items():
-        for el in pt.track.elements:
-            image = rec.images[el.image_id]
-            xy = image.project_point(pt.xyz)
-            err = np.inf if xy is None else float(np.linalg.norm(xy - image.points2D[el.point2D_idx].xy))
-            out.append((el.image_id, el.point2D_idx, pid, err))
-    return out
-
-
-def _adjust(rec, refine_focal: bool):
-    """pycolmap's bundle adjuster over every registered view, gauge fixed by two cameras (a free
-    similarity would leave the normal equations singular), Cauchy loss, its log lines silenced."""
-    import pycolmap
-
-    opts = pycolmap.BundleAdjustmentOptions()
-    opts.refine_focal_length, opts.refine_principal_point, opts.refine_extra_params = refine_focal, False, False
-    opts.print_summary = False
-    opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY  # robust to the matches that slip through
-    config = pycolmap.BundleAdjustmentConfig()
-    for image_id in rec.reg_image_ids():
-        config.add_image(image_id)
-    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
-    with _native_stderr_quiet():
-        pycolmap.create_default_bundle_adjuster(opts, config, rec).solve()
-
-
-@contextlib.contextmanager
-def _native_stderr_quiet():
-    """COLMAP and Ceres log through glog straight to file descriptor 2, whatever pycolmap.logging says."""
-    sys.stderr.flush()
-    saved = os.dup(2)
-    try:
-        with open(os.devnull, "w") as null:
-            os.dup2(null.fileno(), 2)
-            yield
-    finally:
-        os.dup2(saved, 2)
-        os.close(saved)
-
-
-def _filter(rec, max_px: float, min_inliers: int):
-    """Remove observations reprojecting worse than max_px, then de-register the views left with fewer than
-    min_inliers and those no longer connected (by shared points) to the largest group: bundle adjustment
-    fixes the gauge once, so a second group would float free."""
-    for image_id, idx, pid, err in _observations(rec):
-        if err > max_px and rec.exists_point3D(pid):
-            rec.delete_observation(image_id, idx)
-    while True:
-        counts = {i: 0 for i in rec.reg_image_ids()}
-        for image_id, *_ in _observations(rec):
-            counts[image_id] += 1
-        strong = [i for i, c in counts.items() if c >= min_inliers]
-        tracks = [[(el.image_id, 0) for el in pt.track.elements] for pt in rec.points3D.values()]
-        keep = set(largest_component([[e for e in t if e[0] in strong] for t in tracks], strong))
-        weak = [i for i in counts if i not in keep]
-        if not weak:
-            return
-        for i in weak:
-            rec.deregister_frame(rec.images[i].frame_id)
-
-
-def _align(ext_pred, ext_ref, views):
-    """Refined cameras in the predicted frame and scale: the first refined view keeps its predicted pose,
-    the camera centres keep the predicted spread (bundle adjustment fixes neither)."""
-    r = views[0]
-    rot_a = ext_ref[r][:, :3].T @ ext_pred[r][:, :3]  # predicted world -> refined world (rotation)
-    centre = lambda e: -e[:, :3].T @ e[:, 3]  # noqa: E731
-    c_pred = np.stack([centre(ext_pred[i]) for i in views])
-    c_ref = np.stack([centre(ext_ref[i]) for i in views])
-    spread_ref = np.linalg.norm(c_ref - c_ref[0], axis=-1).mean()
-    scale = spread_ref / max(np.linalg.norm(c_pred - c_pred[0], axis=-1).mean(), 1e-12) if len(views) > 1 else 1.0
-    out = ext_pred.copy()
-    for k, i in enumerate(views):
-        rot = ext_ref[i][:, :3] @ rot_a
-        c = rot_a.T @ (c_ref[k] - c_ref[0]) / max(scale, 1e-12) + c_pred[0]
-        out[i] = np.concatenate([rot, (-rot @ c)[:, None]], axis=1)
-    return out
+__all__ = ["RefineReport", "refine", "with_cameras", "with_intrinsics"]
 
 
 def with_intrinsics(rec, K_orig):
@@ -171,7 +55,6 @@ def with_intrinsics(rec, K_orig):
 def with_cameras(rec, extrinsic, intrinsic):
     """`rec` with these cameras ([S, 3, 4] camera-from-world, [S, 3, 3] at model size) and the outputs
     that depend on them (pose encoding, points from depth) recomputed."""
-
     p = dict(rec.predictions)
     p["extrinsic"], p["intrinsic"] = np.asarray(extrinsic, np.float32), np.asarray(intrinsic, np.float32)
     hw = p["images"].shape[-2:]
@@ -181,94 +64,208 @@ def with_cameras(rec, extrinsic, intrinsic):
     return dataclasses.replace(rec, predictions=p)
 
 
+@dataclasses.dataclass(frozen=True)
+class Options:
+    fix_intrinsics: bool
+    shared_camera: bool
+    camera_model: str
+    max_features: int
+    max_pairs: int
+    exhaustive_up_to: int
+    agree_deg: float
+    agree_min: float
+    max_reproj_px: float
+    min_inliers: int
+    verify_px: float
+    progress: bool
+
+
 def refine(rec, *, intrinsics=None, fix_intrinsics: bool | None = None, shared_camera: bool = False,
            camera_model: str = "PINHOLE", fixed_poses: dict | None = None, progress: bool = False,
-           max_features: int = 4096, max_pairs: int = 10, thresh_px: float | None = None,
-           max_reproj_px: float | None = None, min_inliers: int = 16, tracker=None, track_queries: int = 4,
-           track_points: int = 512):
+           max_features: int = 8192, max_pairs: int = 20, exhaustive_up_to: int = 64, agree_deg: float = 10.0,
+           agree_min: float = 0.5, max_reproj_px: float | None = None, min_inliers: int = 16,
+           verify_px: float = 4.0, tracker=None, track_queries: int = 4, track_points: int = 512):
     """Refined cameras for `rec` -> (a new Reconstruction, RefineReport). See the module docstring.
 
     intrinsics: known K at the original image size ([3, 3] or [S, 3, 3]); they replace the predicted
     ones and stay fixed (fix_intrinsics defaults to True with them, False without).
-    shared_camera: one camera (intrinsics) for every view, e.g. the frames of one video; then every
-    view's original image must have the same size.
-    camera_model: the COLMAP camera model bundle adjustment fits: "PINHOLE" (fx, fy, cx, cy),
-    "SIMPLE_RADIAL" (f, cx, cy, k) or "OPENCV" (fx, fy, cx, cy, k1, k2, p1, p2). The returned
-    `intrinsic` is the pinhole part; distortion parameters are in the report (`cameras`).
+    shared_camera: one camera (intrinsics) for every view, e.g. the frames of one video; every view's
+    original image must then have the same size.
+    camera_model: the COLMAP camera model refined: "PINHOLE" (fx, fy, cx, cy), "SIMPLE_RADIAL" (f, cx,
+    cy, k) or "OPENCV" (fx, fy, cx, cy, k1, k2, p1, p2). The returned `intrinsic` is its pinhole part;
+    every registered view's model and parameters (original pixels) are in the report's `cameras`.
     fixed_poses: {view index: [3, 4] camera-from-world in `rec`'s frame} held fixed in bundle
-    adjustment; the result is then in the frame of those poses (no Sim(3) back to the prediction).
+    adjustment (returned exactly); the result is then in the frame of those poses.
     progress: bars over feature extraction and the view pairs matched (or the query views tracked).
+    agree_deg, agree_min: the criterion choosing BA or the mapper (module docstring).
+    max_reproj_px: observations reprojecting worse go (original pixels; default 4 px at 1024 px, at least 2).
     tracker: correspondences from a track head (`tracks.model_tracker`) instead of SIFT: `track_points`
     corners in each of `track_queries` query views, followed through every view.
     """
-    if shared_camera or camera_model != "PINHOLE" or fixed_poses:
-        raise NotImplementedError("shared_camera, camera_model and fixed_poses arrive with the pycolmap pipeline")
-    known = None
-    if intrinsics is not None:
+    fixed = _check(rec, camera_model, shared_camera, fixed_poses)
+    known = intrinsics is not None
+    if known:
         rec = with_intrinsics(rec, intrinsics)
-        known = np.broadcast_to(np.asarray(intrinsics, np.float64), (len(rec.frames), 3, 3))
-    fix = (intrinsics is not None) if fix_intrinsics is None else fix_intrinsics
-    names, frames, (s, _, h, w) = rec.names, rec.frames, rec.predictions["images"].shape
+    side = max(max(f.orig_hw) for f in rec.frames)
+    opts = Options((known if fix_intrinsics is None else bool(fix_intrinsics)), bool(shared_camera), camera_model,
+                   max_features, max_pairs, exhaustive_up_to, agree_deg, agree_min,
+                   max_reproj_px or max(2.0, 4.0 * side / 1024), min_inliers, verify_px, progress)
+    K_orig = (np.broadcast_to(np.asarray(intrinsics, np.float64), (len(rec.frames), 3, 3)).copy() if known else
+              np.stack([intrinsics_to_original(k, f) for k, f in zip(rec.intrinsic.astype(np.float64), rec.frames)]))
+    if shared_camera:  # one camera: the views' mean
+        K_orig[:] = K_orig.mean(0)
+    ext = rec.extrinsic.astype(np.float64)
+    for v, pose in fixed.items():
+        ext[v] = pose
+    report = RefineReport.empty(rec.names, "SIFT" if tracker is None else "track head")
+    start, model = time.time(), None
+    with tempfile.TemporaryDirectory(prefix="vggt3_ba_") as tmp:
+        try:
+            model = _run(rec, tmp, K_orig, ext, fixed, opts, report, tracker, track_queries, track_points)
+        except Exception as e:  # noqa: BLE001 — any pycolmap failure: keep the prediction, say why
+            report.error, model = f"{type(e).__name__}: {e}", None
+        out = _result(rec, model, K_orig, ext, fixed, report)
+    report.seconds = time.time() - start
+    return out, report
+
+
+def _check(rec, camera_model, shared_camera, fixed_poses) -> dict:
+    s = len(rec.frames)
     if s < 2:
         raise ValueError("bundle adjustment needs at least 2 views")
-    thresh = thresh_px or 0.1 * max(h, w)
-    orig_side = max(max(f.orig_hw) for f in frames)
-    max_reproj = max_reproj_px or max(2.0, 8.0 * orig_side / 1024)
-    K, ext, depth = rec.intrinsic.astype(np.float64), rec.extrinsic.astype(np.float64), rec.depth.astype(np.float64)
-    epipolar = max(1.0, orig_side / 1024)
+    if camera_model not in database.CAMERA_MODELS:
+        raise ValueError(f"camera_model must be one of {', '.join(database.CAMERA_MODELS)}; got {camera_model!r}")
+    if shared_camera and len({tuple(f.orig_hw) for f in rec.frames}) > 1:
+        raise ValueError("shared_camera needs every original image to have the same size; got "
+                         f"{sorted({tuple(f.orig_hw) for f in rec.frames})}")
+    fixed = {}
+    for v, pose in (fixed_poses or {}).items():
+        pose = np.asarray(pose, np.float64)
+        if not (isinstance(v, (int, np.integer)) and 0 <= v < s) or pose.shape != (3, 4) or not np.isfinite(pose).all():
+            raise ValueError(f"fixed_poses must map view indices in [0, {s}) to finite [3, 4] camera-from-world "
+                             f"matrices; got {v!r} -> shape {pose.shape}")
+        fixed[int(v)] = pose
+    return fixed
+
+
+def _correspond(rec, tmp, K_orig, opts: Options, report, tracker, track_queries, track_points):
+    """The database with verified matches; its cameras start from K_orig -> (path, {view: (image, camera)})."""
+    db = os.path.join(tmp, "database.db")
+    names = database.write_images(rec, tmp)
     if tracker is None:
-        kps, kps_m, tracks = correspondences(rec, max_features, max_pairs, thresh, epipolar, progress)
+        database.extract(db, tmp, names, shared=opts.shared_camera, max_features=opts.max_features,
+                         progress=opts.progress)
     else:
-        kps, kps_m, tracks = tracked(rec, tracker, queries=track_queries, max_points=track_points,
-                                     thresh_px=thresh, epipolar_px=epipolar, progress=progress)
-    source = "SIFT" if tracker is None else "track head"
-    seen = np.bincount([v for t in tracks for v, _ in t], minlength=s)
-    views = [i for i in range(s) if seen[i] >= min_inliers]
-    for _ in range(2):  # keep the tracks' observations in those views, then their best-connected group
-        tracks = [t for t in ([(v, k) for v, k in t if v in views] for t in tracks) if len(t) >= 2]
-        views = largest_component(tracks, views)
-    if len(views) < 2 or not tracks:
-        return rec, RefineReport([], names, dict.fromkeys(names, 0), 0, float("nan"), float("nan"), source)
-    # known intrinsics go into the adjustment exactly as given (original pixels, like the keypoints)
-    K_orig = known if known is not None else np.stack([intrinsics_to_original(k, f) for k, f in zip(K, frames)])
-    points = [_initial_point(t, kps, kps_m, depth, K, K_orig, ext, 4 * max_reproj) for t in tracks]
-    rgb = np.moveaxis(rec.predictions["images"], 1, -1)
-    colors = [(rgb[v][tuple(np.clip(np.floor(kps_m[v][k][::-1]).astype(int), 0, [h - 1, w - 1]))] * 255).round()
-              for (v, k), *_ in tracks]  # each track's first observation
-    model, ids = _colmap_model(names, [f.orig_hw for f in frames], K_orig, ext, kps, tracks, points, colors, views)
-    for _ in range(2):  # adjust, drop what still reprojects badly, adjust again
-        _adjust(model, not fix)
-        _filter(model, max_reproj, min_inliers)
-    return _result(rec, model, dict(zip(ids, points)), K_orig, ext, source)
+        kps, matches = track_head.correspondences(rec, tracker, queries=track_queries, max_points=track_points,
+                                                  progress=opts.progress)
+        database.import_tracks(db, tmp, names, kps, matches, shared=opts.shared_camera)
+    ids = database.image_ids(db)
+    cameras = {cid: database.camera(K_orig[v], rec.frames[v].orig_hw, opts.camera_model, cid, opts.fix_intrinsics)
+               for v, (_, cid) in sorted(ids.items(), reverse=True)}  # shared: view 0's
+    database.set_cameras(db, cameras)
+    if tracker is None:
+        p = rec.predictions
+        pairs = overlapping_pairs(rec.depth.astype(np.float64), p["intrinsic"].astype(np.float64),
+                                  p["extrinsic"].astype(np.float64), rec._inside_original(), opts.max_pairs,
+                                  exhaustive_up_to=opts.exhaustive_up_to)
+        database.match(db, tmp, pairs, max_error_px=opts.verify_px, progress=opts.progress)
+    else:
+        pairs = sorted(matches)
+        database.verify(db, opts.verify_px)
+    report.pairs_matched = len(pairs)
+    return db, ids, cameras
 
 
-def _initial_point(track, kps, kps_m, depth, K, K_orig, ext, max_err):
-    """Triangulated from the initial cameras where that reprojects within max_err (wide baselines),
-    else the median of the observations lifted with the predicted depth."""
-    xyz, err = triangulate(K_orig, ext, [kps[v][k] for v, k in track], [v for v, _ in track])
-    if err <= max_err:
-        return xyz
-    return np.median(np.stack([lift(depth[v], K[v], ext[v], kps_m[v][k][None])[0] for v, k in track]), 0)
+def _agreement(geoms: dict, ext, agree_deg: float):
+    """(share of the verified pairs' inlier matches whose pair's relative rotation the prediction agrees
+    with, the views agreeing on at least half of theirs, pairs compared)."""
+    votes: dict = {}
+    agree = []  # (agrees, inliers): a pair's vote weighs its inlier count (few-inlier pairs' poses are weak)
+    for (i, j), (n, rot) in geoms.items():
+        if rot is None:
+            continue
+        pred = ext[j][:, :3] @ ext[i][:, :3].T
+        cos = (np.trace(pred.T @ rot) - 1) / 2
+        agree.append((np.degrees(np.arccos(np.clip(cos, -1, 1))) < agree_deg, n))
+        for v in (i, j):
+            votes.setdefault(v, []).append(agree[-1])
+    share = lambda b: sum(n for ok, n in b if ok) / max(sum(n for _, n in b), 1)  # noqa: E731
+    views = sorted(v for v, b in votes.items() if share(b) >= 0.5)
+    return float(share(agree)), views, len(agree)
 
 
-def _result(rec, model, initial: dict, K_orig, ext, source: str):
-    names = rec.names
-    refined = sorted(i - 1 for i in model.reg_image_ids())
-    obs = _observations(model)
-    inliers = dict.fromkeys(names, 0)
-    before = []
-    for image_id, idx, pid, _ in obs:
-        inliers[names[image_id - 1]] += 1
-        xy, _ = project(K_orig[image_id - 1], ext[image_id - 1], initial[pid][None])
-        before.append(np.linalg.norm(xy[0] - model.images[image_id].points2D[idx].xy))
-    ext_ref, K_new = ext.copy(), rec.intrinsic.astype(np.float64).copy()
-    for i in refined:
-        ext_ref[i] = model.images[i + 1].cam_from_world().matrix()
-        fx, fy, _, _ = model.cameras[i + 1].params
-        sx, sy = rec.frames[i].scale_xy
-        K_new[i, 0, 0], K_new[i, 1, 1] = fx / sx, fy / sy
-    out = with_cameras(rec, _align(ext, ext_ref, refined) if refined else ext, K_new)
-    report = RefineReport([names[i] for i in refined], [n for i, n in enumerate(names) if i not in refined],
-                          inliers, model.num_points3D(), float(np.mean(before)) if before else float("nan"),
-                          float(np.mean([e for *_, e in obs])) if obs else float("nan"), source)
-    return out, report
+def _run(rec, tmp, K_orig, ext, fixed, opts: Options, report, tracker, track_queries, track_points):
+    db, ids, cameras = _correspond(rec, tmp, K_orig, opts, report, tracker, track_queries, track_points)
+    geoms = database.verified(db)
+    report.pairs_verified = len(geoms)
+    share, agreeing, compared = _agreement(geoms, ext, opts.agree_deg)
+    report.criterion = {"agreeing_pairs": share, "pairs_compared": compared, "agree_deg": opts.agree_deg,
+                        "agree_min": opts.agree_min}
+    if not geoms:
+        return None
+    num = len(rec.frames)
+    model = None
+    if share >= opts.agree_min and len(set(agreeing) | set(fixed)) >= 2:
+        report.path = "BA"
+        model = _adjust_from_prediction(db, tmp, ids, cameras, ext, sorted(set(agreeing) | set(fixed)), fixed, opts)
+        matched = {v for pair in geoms for v in pair}
+        if matched - set(solve.registered(model)):  # the mapper registers the views BA could not place
+            more = solve.map_views(db, tmp, fix_intrinsics=opts.fix_intrinsics, num_views=num, start=model)
+            if more is not None and more.num_reg_images() > model.num_reg_images():
+                model, report.path = more, "BA + mapper"
+                solve.adjust(model, fix_intrinsics=opts.fix_intrinsics, refine_extra=True, constant=set(fixed))
+    if model is None or model.num_reg_images() < 2:
+        report.path = "mapper"
+        model = solve.map_views(db, tmp, fix_intrinsics=opts.fix_intrinsics, num_views=num)
+    if model is None:
+        return None
+    return _into_frame(model, ext, fixed, opts, report)
+
+
+def _adjust_from_prediction(db, tmp, ids, cameras, ext, views, fixed, opts: Options):
+    """BA from the predicted poses: triangulate, adjust, filter, re-triangulate from the refined poses, adjust."""
+    model = solve.start_model(db, ids, cameras, ext, [v for v in views if v in ids])
+    for _ in range(2):
+        model = solve.triangulate(model, db, tmp)
+        solve.adjust(model, fix_intrinsics=opts.fix_intrinsics, refine_extra=True, constant=set(fixed))
+        solve.filter_model(model, opts.max_reproj_px, opts.min_inliers, keep=set(fixed))
+    solve.adjust(model, fix_intrinsics=opts.fix_intrinsics, refine_extra=True, constant=set(fixed))
+    return model
+
+
+def _into_frame(model, ext, fixed, opts: Options, report):
+    """The model in the frame of the given poses (held fixed in a last adjustment) or of the prediction."""
+    reg = solve.registered(model)
+    given = {v: ext[v] for v in fixed if v in reg}
+    if report.path != "BA" or len(given) < 2:  # BA with two given poses is in their frame already
+        report.scale = solve.align(model, given if len(given) >= 3 else {v: ext[v] for v in range(len(ext))})
+    if given:
+        for v, pose in given.items():
+            solve.set_pose(model, reg[v], pose)
+        solve.adjust(model, fix_intrinsics=opts.fix_intrinsics, refine_extra=True, constant=set(given))
+        solve.filter_model(model, opts.max_reproj_px, opts.min_inliers, keep=set(given))
+    return model
+
+
+def _result(rec, model, K_orig, ext, fixed, report):
+    """The refined cameras where the model registered a view, the predicted (or given) ones elsewhere."""
+    names, s = rec.names, len(rec.frames)
+    ext_out, K_out = ext.copy(), rec.intrinsic.astype(np.float64).copy()
+    reg = solve.registered(model) if model is not None else {}
+    for v, image_id in reg.items():
+        image = model.images[image_id]
+        ext_out[v] = image.cam_from_world().matrix()
+        cam = model.cameras[image.camera_id]
+        K_out[v] = intrinsics_to_model(np.asarray(cam.calibration_matrix(), np.float64), rec.frames[v])
+        report.cameras[names[v]] = {"model": cam.model_name, "params": [float(x) for x in cam.params]}
+    for v, pose in fixed.items():
+        ext_out[v] = pose
+    report.refined = [names[v] for v in sorted(reg)]
+    report.dropped = [names[v] for v in range(s) if v not in reg]
+    if model is not None and reg:
+        report.tracks = model.num_points3D()
+        for pt in model.points3D.values():
+            for el in pt.track.elements:
+                report.inliers[names[solve.view_of(model, el.image_id)]] += 1
+        report.reproj_before_px, report.reproj_after_px = solve.reprojection(model, K_orig, ext)
+    return with_cameras(rec, ext_out, K_out)

@@ -1,15 +1,15 @@
-"""Correspondences for bundle adjustment from a model's track head (VGGT-1B has one; VGG-T³ does not).
+"""Correspondences for refinement from a model's track head (VGGT-1B has one; VGG-T³ does not).
 
 A few query views (evenly spaced, view 0 first) get corner keypoints on their model-input image; the
 track head follows each through every view. The official head tracks points of view 0 only, so each
 query view is put first and the model runs again on that order (one forward per query view). An
-observation is kept where the head calls it visible (`vis ≥ vis_thresh`, the official demo's 0.2),
-it lies in the original image, the predicted geometry agrees (`matching.consistent`) and a RANSAC
-epipolar geometry with the query view keeps it. Each tracked keypoint is one track; the query view's
-observation is the keypoint itself.
+observation is kept where the head calls it visible (`vis ≥ vis_thresh`, the official demo's 0.2)
+and it lies in the original image; it becomes a keypoint of its view matched to the query's keypoint.
+pycolmap then verifies these matches as it does SIFT's (`database.verify`) and builds the tracks.
+Unmeasured on real photos: VGGT-1B's weights cannot be had here (the synthetic tests use a perfect head).
 
 Pixels: the track head, like OpenCV, puts pixel centres at integers (its sampler aligns corners); the
-returned keypoints use the exports' convention, centres at +½ (see `matching`).
+returned keypoints use the exports' convention, centres at +½ (see `geometry`).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from vggt3_jax.reconstruction.ba.matching import consistent, epipolar_inliers, to_original
+from vggt3_jax.reconstruction.ba.geometry import to_original
 
 
 def query_views(num_views: int, count: int) -> list[int]:
@@ -52,48 +52,36 @@ def model_tracker(model, images_s3hw, ttt_steps=None):
     return tracker
 
 
-def correspondences(rec, tracker, *, queries: int, max_points: int, thresh_px: float, epipolar_px: float,
-                    vis_thresh: float = 0.2, progress: bool = False):
-    """Keypoints per view (original pixels), the same in model pixels, and tracks [(view, keypoint), ...]."""
-    depth, K, ext = rec.depth.astype(np.float64), rec.intrinsic.astype(np.float64), rec.extrinsic.astype(np.float64)
+def correspondences(rec, tracker, *, queries: int, max_points: int, vis_thresh: float = 0.2,
+                    progress: bool = False):
+    """Keypoints per view ([n, 2], original pixels) and raw matches {(i, j): [m, 2] keypoint indices}, i < j."""
     images, inside = rec.predictions["images"], rec._inside_original()
-    kps_m: list = [[] for _ in rec.frames]
-    tracks = []
-    for q in tqdm(query_views(len(rec.frames), queries), desc="tracking", unit="query view", disable=not progress,
-                  leave=False):
+    s, h, w = inside.shape
+    kps: list = [[] for _ in rec.frames]
+    matches: dict = {}
+    for q in tqdm(query_views(s, queries), desc="tracking", unit="query view", disable=not progress, leave=False):
         qxy = corners(images[q], inside[q], max_points)
         if not len(qxy):
             continue
         track, vis = tracker(q, qxy)
         xy = np.asarray(track, np.float64) + 0.5  # -> centres at +½
         xy[q] = qxy + 0.5
-        ok = _kept(rec, depth, K, ext, inside, q, xy, np.asarray(vis) >= vis_thresh, thresh_px, epipolar_px)
-        for n in np.nonzero(ok.sum(0) >= 2)[0]:
-            tracks.append([(v, _add(kps_m[v], xy[v, n])) for v in np.nonzero(ok[:, n])[0]])
-    kps_m = [np.asarray(k, np.float64).reshape(-1, 2) for k in kps_m]
-    return [to_original(k, f) for k, f in zip(kps_m, rec.frames)], kps_m, tracks
+        q_idx = _add(kps[q], to_original(xy[q], rec.frames[q]))
+        for v in range(s):
+            u, r = np.floor(xy[v, :, 0]).astype(int), np.floor(xy[v, :, 1]).astype(int)
+            ok = (np.asarray(vis[v]) >= vis_thresh) & (u >= 0) & (u < w) & (r >= 0) & (r < h)
+            ok[ok] &= inside[v][r[ok], u[ok]]
+            if v == q or not ok.any():
+                continue
+            v_idx = _add(kps[v], to_original(xy[v, ok], rec.frames[v]))
+            pair = np.stack([q_idx[ok], v_idx], -1) if q < v else np.stack([v_idx, q_idx[ok]], -1)
+            key = (min(q, v), max(q, v))
+            matches[key] = np.concatenate([matches[key], pair]) if key in matches else pair
+    return [np.concatenate(k).reshape(-1, 2) if k else np.zeros((0, 2)) for k in kps], matches
 
 
-def _kept(rec, depth, K, ext, inside, q, xy, visible, thresh_px, epipolar_px) -> np.ndarray:
-    """[S, n]: the observations of query view q's tracks that pass every check (q's own always do)."""
-    s, h, w = inside.shape
-    ok = np.zeros(xy.shape[:2], bool)
-    ok[q] = True
-    for v in range(s):
-        if v == q:
-            continue
-        u, r = np.floor(xy[v, :, 0]).astype(int), np.floor(xy[v, :, 1]).astype(int)
-        m = visible[v] & (u >= 0) & (u < w) & (r >= 0) & (r < h)
-        m[m] &= inside[v][r[m], u[m]]
-        m[m] &= consistent(depth, K, ext, q, v, xy[q, m], xy[v, m], thresh_px)
-        idx = np.nonzero(m)[0]
-        if len(idx):
-            a, b = to_original(xy[q, idx], rec.frames[q]), to_original(xy[v, idx], rec.frames[v])
-            m[idx[~epipolar_inliers(a, b, epipolar_px)]] = False
-        ok[v] = m
-    return ok
-
-
-def _add(points: list, xy) -> int:
-    points.append(xy)
-    return len(points) - 1
+def _add(points: list, xy) -> np.ndarray:
+    """Append keypoints [n, 2] to a view's list -> their indices."""
+    start = sum(len(p) for p in points)
+    points.append(np.asarray(xy, np.float64).reshape(-1, 2))
+    return np.arange(start, start + len(points[-1]))
