@@ -29,7 +29,8 @@ def _as_frames(images: np.ndarray) -> list:
 
 def reconstruct(model, images, options: ExecOptions | None = None, *, mode: str = "crop", fps: float = 1.0,
                 size: int | None = None, progress: bool = False, output_dir: str | None = None,
-                overwrite: bool = False, restart: bool = False, **exec_kw) -> Reconstruction:
+                overwrite: bool = False, restart: bool = False, stats: dict | None = None,
+                **exec_kw) -> Reconstruction:
     """Reconstruct a folder, a list of paths (images or videos) or an array [S,3,H,W] in [0, 1].
 
     Paths are loaded and preprocessed as the official demos do, bit for bit (`vggt3_jax.load_images`:
@@ -37,6 +38,7 @@ def reconstruct(model, images, options: ExecOptions | None = None, *, mode: str 
     official models); TTT models also return the fitted localization Scene (`rec.scene`), streamed or
     not. options / exec_kw: how to run (`vggt3_jax.ExecOptions`: ttt_steps, mesh, stream_chunk, ...).
     progress: bars while the images load and the views stream (as ExecOptions.progress; off by default).
+    stats: a dict that receives the run's figures (`runtime.run`'s: stream_chunk, peak_device_bytes).
 
     output_dir (out of core): the images and every per-view output go to `output_dir/predictions/`
     as they are produced (layout: `vggt3_jax.io.sink`) and the returned Reconstruction reads them from
@@ -53,17 +55,18 @@ def reconstruct(model, images, options: ExecOptions | None = None, *, mode: str 
     if output_dir is None:
         arr, frames = load_inputs(images, mode=mode, fps=fps, size=size, progress=progress)
         sink = MemorySink()
-        scene = _run_into(model, arr, opts, sink)
+        scene = _run_into(model, arr, opts, sink, stats)
         return Reconstruction({k: np.asarray(v)[0] for k, v in sink.arrays().items()}, frames, scene)
     paths = list_inputs(images)[0] if _is_paths(images) else []
     fp = fingerprint(model, images, opts, mode=mode, fps=fps, size=size)
     with resumable_dir(output_dir, overwrite, fp, inputs=paths, restart=restart) as (tmp, journal):
-        into_folder(model, images, opts, folder=tmp, journal=journal, mode=mode, fps=fps, size=size, progress=progress)
+        into_folder(model, images, opts, folder=tmp, journal=journal, mode=mode, fps=fps, size=size, progress=progress,
+                    stats=stats)
     return _opened(os.path.abspath(output_dir))
 
 
 def into_folder(model, images, opts: ExecOptions, *, folder: str, journal, mode: str, fps: float, size: int,
-                progress: bool | None = None) -> Reconstruction:
+                progress: bool | None = None, stats: dict | None = None) -> Reconstruction:
     """The out-of-core run into `folder` (a `resumable_dir` staging folder), each phase recorded in
     `journal` as it completes and skipped when an interrupted run already recorded it: the images,
     the passes and heads (`runtime.streaming`), the predictions. -> the Reconstruction in `folder`."""
@@ -80,7 +83,7 @@ def into_folder(model, images, opts: ExecOptions, *, folder: str, journal, mode:
         if journal.get("chunk") is not None:  # the interrupted run's minibatches
             opts = opts.replace(stream_chunk=journal.get("chunk"))
         sink = DiskSink(pred, len(frames), journal)
-        scene = _run_into(model, store.PaddedViews(disk, len(disk)), opts, sink)
+        scene = _run_into(model, store.PaddedViews(disk, len(disk)), opts, sink, stats)
         sink.close()
         if scene is not None:
             scene.save(os.path.join(folder, "scene.npz"))
@@ -114,12 +117,12 @@ def fingerprint(model, images, opts: ExecOptions, **load) -> dict:
     return json.loads(json.dumps({"model": h.hexdigest(), "inputs": inputs, "load": load, "run": run}, default=str))
 
 
-def _run_into(model, images, opts: ExecOptions, sink):
+def _run_into(model, images, opts: ExecOptions, sink, stats: dict | None = None):
     """One run (map for TTT models: predictions and the scene at once) with every per-view output, the
     images and the cameras' geometry in `sink`, each block checked finite -> the Scene or None."""
     mode = "map" if model.config.is_ttt else "predict"
     checked = _Finite(sink)
-    preds, extras = runtime.run(model, mode, images, opts, sink=checked)
+    preds, extras = runtime.run(model, mode, images, opts, sink=checked, stats=stats)
     pose = parallel.gather(preds["pose_enc"])
     check_finite({"pose_enc": pose})
     if not isinstance(images, runtime.ViewSource):  # on disk, the images are already there

@@ -1,0 +1,169 @@
+"""Out-of-core VGG-T³ at thousands of views: seconds per view, host peak, device footprint and disk
+versus N, plus one kill and resume at the largest N.
+
+    python benchmarks/out_of_core.py                                     # tiny_ttt, N = 1,000 3,000 10,000
+    python benchmarks/out_of_core.py --views 200 400 --kill-at 400 --out /tmp/ooc.json
+
+Each N runs in a fresh process: the tiny VGG-T³ preset (random weights, 70 px) reconstructs the first
+N of a folder of synthetic photos (a textured pan, PNG) with `reconstruct(output_dir=)`, views streamed
+--chunk at a time, after a warm-up run on 2 minibatches that compiles every step (the minibatch shape
+is the same at every N). Measured around the timed run: wall seconds; the host's peak resident memory
+less the resident memory before it (the kernel's VmHWM, reset through /proc/self/clear_refs); the
+device footprint XLA assigns to the largest step (compiled memory analysis, `stats`); the staging
+folder's peak disk use (polled every 0.2 s) and the finished outputs' bytes. Then, at --kill-at, the
+run is killed with SIGKILL (VGGT3_KILL_AT=passes:K, halfway through the mapping passes), started again
+and timed, and its outputs compared byte for byte with the uninterrupted run's. Linux only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import filecmp
+import json
+import os
+import shutil
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def _status(key: str) -> int:
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) * 1024 for line in f if line.startswith(key))  # kB
+
+
+def _disk_bytes(folder: str) -> int:
+    total = 0
+    for root, _, files in os.walk(folder):
+        for f in files:
+            try:
+                total += os.stat(os.path.join(root, f)).st_blocks * 512
+            except OSError:
+                pass  # a spill file replaced between listing and stat
+    return total
+
+
+def write_views(folder: str, n: int, size: int) -> list[str]:
+    """n synthetic photos (one smooth texture panned), written once and reused by every N."""
+    import cv2
+
+    os.makedirs(folder, exist_ok=True)
+    rng = np.random.default_rng(0)
+    base = cv2.GaussianBlur((rng.random((size * 4, size * 4, 3)) * 255).astype(np.uint8), (0, 0), 2)
+    paths = [os.path.join(folder, f"view_{i:05d}.png") for i in range(n)]
+    for i, p in enumerate(paths):
+        if not os.path.exists(p):
+            y, x = (i // 97) % (3 * size), (7 * i) % (3 * size)
+            cv2.imwrite(p, base[y:y + size, x:x + size])
+    return paths
+
+
+class _DiskPeak(threading.Thread):
+    """The peak disk use of the folders beside `out` whose name starts with '.<out name>.' (staging)."""
+
+    def __init__(self, out: str):
+        super().__init__(daemon=True)
+        self.out, self.peak, self.stop = out, 0, threading.Event()
+
+    def run(self):
+        parent, stem = os.path.dirname(self.out), "." + os.path.basename(self.out) + "."
+        while not self.stop.wait(0.2):
+            names = [n for n in os.listdir(parent) if n.startswith(stem)]
+            self.peak = max(self.peak, sum(_disk_bytes(os.path.join(parent, n)) for n in names))
+
+
+def child(args) -> dict:
+    """One run at N views (in its own process)."""
+    import vggt3_jax
+
+    model = vggt3_jax.build_model("tiny_ttt")
+    paths = write_views(args.images, args.n, args.size)[: args.n]
+    run = dict(size=args.size, stream_chunk=args.chunk)
+    warm = args.out + ".warm"
+    if not os.path.exists(args.out + f".{'vggt3-run'}"):  # a resumed run compiles as part of what it costs
+        vggt3_jax.reconstruct(model, paths[: 2 * args.chunk], output_dir=warm, overwrite=True, **run)
+        shutil.rmtree(warm)
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")  # reset VmHWM to the current resident size
+    rss0, stats, disk = _status("VmRSS:"), {}, _DiskPeak(args.out)
+    disk.start()
+    t = time.perf_counter()
+    vggt3_jax.reconstruct(model, paths, output_dir=args.out, stats=stats, **run)
+    seconds = time.perf_counter() - t
+    disk.stop.set()
+    disk.join()
+    return dict(n=args.n, seconds=round(seconds, 2), s_per_view=round(seconds / args.n, 5),
+                host_growth_mib=round((_status("VmHWM:") - rss0) / 2**20, 1),
+                device_mib=round(stats.get("peak_device_bytes", 0) / 2**20, 2),
+                staging_peak_mib=round(disk.peak / 2**20, 1), outputs_mib=round(_disk_bytes(args.out) / 2**20, 1))
+
+
+def _spawn(args, n: int, out: str, kill: str | None = None):
+    cmd = [sys.executable, os.path.abspath(__file__), "--child", "--n", str(n), "--size", str(args.size),
+           "--chunk", str(args.chunk), "--images", args.images, "--out-dir", out]
+    env = dict(os.environ, MALLOC_MMAP_THRESHOLD_="65536", VGGT3_KILL_AT=kill or "")
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    if kill:
+        return r
+    if r.returncode:
+        raise SystemExit(f"N={n}: the run failed:\n{r.stderr[-3000:]}")
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def _identical(a: str, b: str) -> bool:
+    pa, pb = os.path.join(a, "predictions"), os.path.join(b, "predictions")
+    names = sorted(os.listdir(pa))
+    return names == sorted(os.listdir(pb)) and filecmp.cmpfiles(pa, pb, names, shallow=False)[0] == names
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--views", type=int, nargs="+", default=[1000, 3000, 10000])
+    p.add_argument("--size", type=int, default=70, help="model-input width (the tiny preset's 70 px)")
+    p.add_argument("--chunk", type=int, default=100, help="views per streamed step")
+    p.add_argument("--kill-at", type=int, default=None, help="N of the kill + resume (default: the largest)")
+    p.add_argument("--work", default="/tmp/vggt3_out_of_core", help="scratch folder (photos and outputs)")
+    p.add_argument("--out", help="write the figures as JSON here too")
+    p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--n", type=int, help=argparse.SUPPRESS)
+    p.add_argument("--images", help=argparse.SUPPRESS)
+    p.add_argument("--out-dir", dest="out_dir_child", help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.child:
+        args.out = args.out_dir_child
+        print(json.dumps(child(args)))
+        return
+    args.images = os.path.join(args.work, "photos")
+    write_views(args.images, max(args.views), args.size)
+    rows = []
+    for n in args.views:
+        out = os.path.join(args.work, f"out{n}")
+        shutil.rmtree(out, ignore_errors=True)
+        rows.append(_spawn(args, n, out))
+        print(json.dumps(rows[-1]), flush=True)
+    logs = np.log([[r["n"], r["seconds"]] for r in rows])
+    slope = float(np.polyfit(logs[:, 0], logs[:, 1], 1)[0]) if len(rows) > 1 else float("nan")
+    result = {"rows": rows, "time_exponent": round(slope, 3),
+              "host_ratio": round(rows[-1]["host_growth_mib"] / rows[0]["host_growth_mib"], 3),
+              "device_ratio": round(rows[-1]["device_mib"] / max(rows[0]["device_mib"], 1e-9), 3)}
+    n = args.kill_at or max(args.views)
+    killed_out = os.path.join(args.work, f"killed{n}")
+    shutil.rmtree(killed_out, ignore_errors=True)
+    passes = 1 + 2 * 4  # the tiny preset: embed + 4 layers × (frame, global)
+    r = _spawn(args, n, killed_out, kill=f"passes:{passes // 2 + 1}")
+    resumed = _spawn(args, n, killed_out)
+    result["kill"] = {"n": n, "killed_exit": r.returncode, "resumed_seconds": resumed["seconds"],
+                      "identical_to_uninterrupted": _identical(killed_out, os.path.join(args.work, f"out{n}"))}
+    print(json.dumps({k: v for k, v in result.items() if k != "rows"}))
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(result, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
