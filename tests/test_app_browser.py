@@ -106,10 +106,20 @@ def _view_pixels(browser, left: int = 0) -> np.ndarray:
     axes gizmo (the bottom-left corner); viser's note that WebGL runs in software is hidden first."""
     browser.execute_script("""for (const e of document.querySelectorAll('[class*="Notification"]'))
         if (e.textContent.includes('Software WebGL')) e.style.display = 'none';""")
-    time.sleep(0.5)
-    img = _screenshot(browser)[:, left:-340].copy()
+    img = _screenshot(browser)[:, left:WIDTH - 340].copy()
     img[-80:, :80] = 255
     return img
+
+
+def _drawn_view(browser) -> np.ndarray:
+    """The view once the points have reached the canvas (a moment after the panel's count) and stay."""
+    shots = [_view_pixels(browser)]
+    end = time.time() + 30
+    while time.time() < end and not (_extent(shots[-1]) > 0 and len(shots) > 1 and
+                                     np.array_equal(shots[-1], shots[-2])):
+        time.sleep(0.5)
+        shots.append(_view_pixels(browser))
+    return shots[-1]
 
 
 def _extent(img: np.ndarray) -> float:
@@ -170,6 +180,9 @@ def test_upload_limit_and_separate_tabs(app):
         the_app.max_upload = limit
     assert "w.png:" in err and "--max-upload-mb" in err
     assert call("PUT", f"/api/upload?session={a}&name=x.txt", b"hi")["error"].startswith("x.txt: not an image")
+    assert call("PUT", f"/api/upload?session={a}&name=clip.mp4", b"hi")["error"] == \
+        "clip.mp4: not a readable video; expected a video OpenCV can decode"
+    assert call("PUT", f"/api/upload?session={a}&name=../../up.png", photo)["uploads"] == ["up.png", "v.png"]
     assert "expected a percentile" in call("POST", f"/api/run?session={a}", b'{"conf_percentile": 101}')["error"]
     assert call("POST", f"/api/run?session={a}", b'{"checkpoint": "/no/such/checkpoint"}')["state"] == "queued"
     done = _wait(lambda: (st := call("GET", f"/api/status?session={a}"))["state"] == "error" and st, 60, "the error")
@@ -206,8 +219,7 @@ def test_reconstruction_is_drawn_and_its_slider_filters_points(app, browser, fin
     assert os.path.isfile(os.path.join(folder, "result", "points.ply"))
     browser.switch_to.frame(browser.find_element("css selector", "#viewer"))
     first = _wait(lambda: max(_drawn(browser), 0), what="the viewer's points")
-    time.sleep(3)  # the points reach the canvas a moment after the panel
-    img = _view_pixels(browser)
+    img = _drawn_view(browser)
     browser.switch_to.default_content()
     _save(browser, "app_after.png")
     assert img.std() > 20 and _extent(img) > 0.15  # not blank: the scene's points, filling the view
@@ -240,12 +252,35 @@ def test_viewer_of_a_saved_folder_renders_framed(browser, finished):
         browser.get(f"http://127.0.0.1:{server.get_port()}/")
         n = _wait(lambda: max(_drawn(browser), 0), what="the viewer's points")
         assert n == len(view.rec.points(50.0)[0])
-        time.sleep(3)
-        img = _view_pixels(browser)
+        img = _drawn_view(browser)
         _save(browser, "viewer.png")
         assert _extent(img) > 0.15  # the first view frames the scene (it used to span ~3 % of the page)
     finally:
         server.stop()
+
+
+@pytest.mark.slow
+def test_bundle_adjustment_from_the_page_shows_both_cameras(app, browser):
+    the_app, url = app
+    sid = _open(browser, url)
+    browser.find_element("css selector", "#files").send_keys(
+        "\n".join(os.path.join(EXAMPLE, n) for n in sorted(os.listdir(EXAMPLE))[:4]))
+    _wait(lambda: len(browser.find_elements("css selector", "#uploads li")) == 4, what="four uploads")
+    browser.find_element("css selector", "#ba").click()
+    browser.find_element("css selector", "#focal").send_keys("60")
+    browser.find_element("css selector", "#run").click()
+    _wait(lambda: browser.find_element("css selector", "#result").is_displayed() or _text(browser, "#error"),
+          300, "the result")
+    assert not _text(browser, "#error") and "(bundle adjusted)" in _text(browser, "#summary")
+    result = os.path.join(the_app.sessions[sid].folder, "result")
+    assert os.path.isfile(os.path.join(result, "bundle_adjustment.json"))
+    assert json.load(open(os.path.join(result, "cameras.json")))  # saved whole
+    browser.switch_to.frame(browser.find_element("css selector", "#viewer"))
+    _wait(lambda: max(_drawn(browser), 0), what="the viewer's points")
+    panel = browser.find_element("tag name", "body").text.split("\n")
+    values = browser.execute_script("return [...document.querySelectorAll('input')].map((e) => e.value)")
+    browser.switch_to.default_content()
+    assert "cameras" in panel and "bundle adjusted" in values  # the predicted/refined toggle, refined shown
 
 
 @pytest.mark.slow
