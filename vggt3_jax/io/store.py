@@ -138,10 +138,10 @@ class Spill:
         a = np.asarray(a)
         out = DiskArray.create(path, a.shape, a.dtype)
         out.write(0, a)
+        return out
+
     def ref(self, name: str) -> str:
         return os.path.join(self.folder, name + ".npy")
-
-        return out
 
     @staticmethod
     def get(handle) -> np.ndarray:
