@@ -1,10 +1,13 @@
-"""Camera accuracy without / with bundle adjustment / with BA and the known intrinsics, on the real posed
-sets of ../shared/data (DTU scan65, Middlebury templeRing, the DeepVideoMVS HoloLens clip).
+"""Camera accuracy without / with refinement (`--ba`) / with it and the known intrinsics / COLMAP alone
+(pycolmap's incremental mapping of the same images, no model), on the real posed sets of ../shared/data
+(DTU scan65, Middlebury templeRing, the DeepVideoMVS HoloLens clip).
 
     python benchmarks/ba.py [--checkpoint demo] [--sets dtu temple hololens] [--out benchmarks/results/ba.md]
 
-Prints (and writes) a markdown table: ATE (RMSE of Sim(3)-aligned camera centres, in the set's units),
-the mean rotation error of all view pairs' relative poses (deg), mAA(30) (%), and the BA report.
+Prints (and writes) a markdown table per set and variant: views registered, ATE (RMSE of Sim(3)-aligned
+camera centres of the views that have a camera, in the set's units), the mean rotation error of all view
+pairs' relative poses (deg) and mAA(30) (%) over ALL view pairs — a pair with a view COLMAP alone did not
+register counts as a 180° error (no camera to give) — and the refinement's path, criterion and report.
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ import argparse
 import glob
 import os
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -53,12 +57,47 @@ def hololens():
 SETS = {"dtu": dtu, "temple": temple, "hololens": hololens}
 
 
-def scores(ext, gt_ext) -> dict:
+def scores(ext, gt_ext, has=None) -> dict:
+    """ATE over the views with a camera (`has`, default all); rotation error and mAA(30) over all pairs,
+    those with a view without a camera at 180°."""
     from vggt3_jax.eval import metrics
 
-    r_err, _ = metrics.relative_pose_errors(np.asarray(ext, np.float64), gt_ext)
-    return {"ate": metrics.ate(np.asarray(ext, np.float64), gt_ext), "rot": float(np.mean(r_err)),
-            "maa30": 100 * metrics.mean_average_accuracy(np.asarray(ext, np.float64), gt_ext, 30)}
+    ext, has = np.asarray(ext, np.float64), np.ones(len(gt_ext), bool) if has is None else np.asarray(has)
+    r_err, t_err = metrics.relative_pose_errors(ext, gt_ext)
+    i, j = np.triu_indices(len(gt_ext), 1)
+    missing = ~(has[i] & has[j])
+    r_err, err = np.where(missing, 180.0, r_err), np.where(missing, 180.0, np.maximum(r_err, t_err))
+    return {"ate": metrics.ate(ext[has], gt_ext[has]) if has.sum() >= 3 else float("nan"),
+            "rot": float(np.mean(r_err)), "maa30": 100 * float(np.mean([(err < t).mean() for t in range(1, 31)])),
+            "registered": int(has.sum())}
+
+
+def colmap_alone(paths) -> tuple[np.ndarray, np.ndarray, float]:
+    """pycolmap's own pipeline on the images, default options: SIFT, exhaustive matching, incremental mapping
+    -> (camera-from-world [S, 3, 4] (identity where not registered), registered [S], seconds)."""
+    import pycolmap
+
+    from vggt3_jax.reconstruction.ba.database import native_quiet
+
+    t = time.time()
+    ext, has = np.tile(np.eye(4)[:3], (len(paths), 1, 1)), np.zeros(len(paths), bool)
+    with tempfile.TemporaryDirectory(prefix="colmap_alone_") as tmp:
+        names = []
+        for k, p in enumerate(paths):
+            names.append(f"{k:06d}{os.path.splitext(p)[1]}")
+            os.symlink(os.path.abspath(p), os.path.join(tmp, names[-1]))
+        db = os.path.join(tmp, "database.db")
+        with native_quiet():
+            pycolmap.extract_features(db, tmp, image_names=names, device=pycolmap.Device.cpu)
+            pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
+            os.makedirs(os.path.join(tmp, "sparse"))
+            models = pycolmap.incremental_mapping(db, tmp, os.path.join(tmp, "sparse"))
+        if models:
+            best = max(models.values(), key=lambda m: m.num_reg_images())
+            for image_id in best.reg_image_ids():
+                k = int(best.images[image_id].name[:6])
+                ext[k], has[k] = best.images[image_id].cam_from_world().matrix(), True
+    return ext, has, time.time() - t
 
 
 def run_set(model, name: str) -> list[dict]:
@@ -67,24 +106,32 @@ def run_set(model, name: str) -> list[dict]:
 
     paths, gt_K, gt_ext, unit = SETS[name]()
     rec = reconstruct(model, paths)
-    rows = [{"set": name, "unit": unit, "variant": "no BA", "views": len(paths), **scores(rec.extrinsic, gt_ext)}]
+    base = {"set": name, "unit": unit, "views": len(paths)}
+    rows = [{**base, "variant": "no BA", **scores(rec.extrinsic, gt_ext)}]
     for variant, kw in (("BA", {}), ("BA + known K", {"intrinsics": gt_K})):
-        t = time.time()
         new, rep = refine(rec, **kw)
-        rows.append({"set": name, "unit": unit, "variant": variant, "views": len(paths),
-                     **scores(new.extrinsic, gt_ext), "refined": len(rep.refined), "tracks": rep.tracks,
-                     "reproj": (rep.reproj_before_px, rep.reproj_after_px), "seconds": time.time() - t})
+        has = np.isin(np.arange(len(paths)), [rec.names.index(n) for n in rep.refined])
+        rows.append({**base, "variant": variant, **scores(new.extrinsic, gt_ext), "registered": int(has.sum()),
+                     "report": rep, "seconds": rep.seconds})
+    ext, has, seconds = colmap_alone(paths)
+    rows.append({**base, "variant": "COLMAP alone", **scores(ext, gt_ext, has), "seconds": seconds})
     return rows
 
 
 def table(rows: list[dict]) -> str:
-    out = ["| set | views | variant | ATE | mean rot. err (deg) | mAA(30) % | views refined | tracks | "
-           "reproj. px before → after |", "|---|---|---|---|---|---|---|---|---|"]
+    out = ["| set | variant | views registered | ATE | mean rot. err (deg) | mAA(30) % | path (criterion) | "
+           "pairs verified | tracks | reproj. px before → after | s |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        extra = (f"{r['refined']} | {r['tracks']} | {r['reproj'][0]:.2f} → {r['reproj'][1]:.2f}"
-                 if "refined" in r else "– | – | –")
-        out.append(f"| {r['set']} | {r['views']} | {r['variant']} | {r['ate']:.4g} {r['unit']} | {r['rot']:.2f} | "
-                   f"{r['maa30']:.1f} | {extra} |")
+        rep = r.get("report")
+        extra = "– | – | – | –"
+        if rep is not None:
+            crit = rep.criterion.get("agreeing_pairs")
+            why = f"{rep.path} ({100 * crit:.0f} % agree)" if crit is not None else rep.path
+            extra = (f"{why} | {rep.pairs_verified} / {rep.pairs_matched} | {rep.tracks} | "
+                     f"{rep.reproj_before_px:.2f} → {rep.reproj_after_px:.2f}")
+        secs = f"{r['seconds']:.0f}" if "seconds" in r else "–"
+        out.append(f"| {r['set']} | {r['variant']} | {r['registered']} / {r['views']} | {r['ate']:.4g} {r['unit']} | "
+                   f"{r['rot']:.2f} | {r['maa30']:.1f} | {extra} | {secs} |")
     return "\n".join(out)
 
 
@@ -102,10 +149,11 @@ def main(argv=None) -> int:
     import vggt3_jax
 
     pycolmap.logging.minloglevel = 2  # bundle adjustment's progress lines
+    t = time.time()
     model = vggt3_jax.load_model(args.checkpoint, progress=False)
     rows = [r for name in args.sets for r in run_set(model, name)]
-    text = (f"checkpoint `{args.checkpoint}` ({model.config.name}, {model.config.dino.img_size} px)\n\n"
-            + table(rows))
+    text = (f"checkpoint `{args.checkpoint}` ({model.config.name}, {model.config.dino.img_size} px), pycolmap "
+            f"{pycolmap.__version__}, {time.time() - t:.0f} s in all\n\n" + table(rows))
     print(text)
     if args.out:
         with open(args.out, "w") as f:
