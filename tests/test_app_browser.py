@@ -137,13 +137,22 @@ def _save(browser, name):
 
 
 def test_page_loads_with_its_controls(app, browser):
-    _, url = app
+    the_app, url = app
     _open(browser, url)
     assert browser.title.startswith("vggt3-jax")
     for css in ("#files", "#checkpoint", "#mode", "#conf", "#steps", "#ba", "#focal", "#run"):
         assert browser.find_element("css selector", css)
     assert browser.find_element("css selector", "#checkpoint").get_attribute("value") == "demo"
     assert not browser.find_element("css selector", "#run").is_enabled()  # nothing uploaded yet
+    first = browser.current_window_handle
+    sid = browser.execute_script("return document.body.dataset.session")
+    browser.switch_to.new_window("tab")  # a second tab: a session of its own
+    try:
+        other = _open(browser, url)
+    finally:
+        browser.close()
+        browser.switch_to.window(first)
+    assert other != sid and len({the_app.sessions[sid].folder, the_app.sessions[other].folder}) == 2
 
 
 def test_a_text_file_named_jpg_is_refused_in_the_page(app, browser, tmp_path):
