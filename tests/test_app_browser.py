@@ -293,6 +293,27 @@ def test_bundle_adjustment_from_the_page_shows_both_cameras(app, browser):
 
 
 @pytest.mark.slow
+def test_a_worker_that_dies_fails_its_run_in_the_page_and_is_replaced(app, browser):
+    the_app, url = app
+    sid = _open(browser, url)
+    browser.find_element("css selector", "#files").send_keys(
+        "\n".join(os.path.join(EXAMPLE, n) for n in sorted(os.listdir(EXAMPLE))[:4]))
+    _wait(lambda: len(browser.find_elements("css selector", "#uploads li")) == 4, what="four uploads")
+    browser.find_element("css selector", "#run").click()
+    _wait(lambda: the_app.sessions[sid].state == "running", 60, "the run to start")
+    dead = the_app.worker
+    dead.kill()  # as the kernel's out-of-memory killer would
+    _wait(lambda: _text(browser, "#error"), 60, "the error")
+    assert f"the worker process ended during the run (exit code {-signal.SIGKILL})" in _text(browser, "#error")
+    assert the_app.worker is not dead and the_app.worker.is_alive()
+    browser.find_element("css selector", "#run").click()  # the next run goes to the new worker
+    _wait(lambda: browser.find_element("css selector", "#result").is_displayed() or _text(browser, "#error"),
+          300, "the result")
+    assert not _text(browser, "#error")
+    assert len(browser.find_elements("css selector", "#views li")) == 4
+
+
+@pytest.mark.slow
 def test_stopping_the_server_leaves_no_half_written_output(tmp_path):
     out = tmp_path / "runs"
     proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "infer.py"), "app", "--host", "0.0.0.0", "--port",

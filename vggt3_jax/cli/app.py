@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import multiprocessing
 import os
+import queue
 import re
 import secrets
 import shutil
@@ -128,12 +129,15 @@ class App:
     def __init__(self, output: str, host: str, defaults: dict, max_upload: int):
         self.output, self.host, self.defaults, self.max_upload = os.path.abspath(output), host, defaults, max_upload
         self.sessions: dict[str, Session] = {}
-        self.lock = threading.Lock()
-        ctx = multiprocessing.get_context("spawn")  # a fresh interpreter: no forked JAX threads
-        self.jobs, self.events = ctx.Queue(), ctx.Queue()
-        self.worker = ctx.Process(target=worker_main, args=(self.jobs, self.events), daemon=True)
-        self.worker.start()
+        self.lock, self.closing = threading.Lock(), False
+        self.ctx = multiprocessing.get_context("spawn")  # a fresh interpreter: no forked JAX threads
+        self._start_worker()
         threading.Thread(target=self._follow, daemon=True).start()
+
+    def _start_worker(self) -> None:
+        self.jobs, self.events = self.ctx.Queue(), self.ctx.Queue()
+        self.worker = self.ctx.Process(target=worker_main, args=(self.jobs, self.events), daemon=True)
+        self.worker.start()
 
     def new_session(self) -> str:
         sid = secrets.token_hex(8)
@@ -183,10 +187,14 @@ class App:
                            output=os.path.join(s.folder, "result")))
 
     def _follow(self) -> None:
-        while True:
+        while not self.closing:
             try:
-                sid, kind, payload = self.events.get()
-            except (EOFError, OSError):  # the worker is gone (the server is stopping)
+                sid, kind, payload = self.events.get(timeout=1.0)
+            except queue.Empty:  # all its events are read: a worker that died now is known dead
+                if not self.worker.is_alive() and not self.closing:
+                    self._lost_worker()
+                continue
+            except (EOFError, OSError, ValueError):  # the queue is closed (the server is stopping)
                 return
             s = self.sessions.get(sid)
             if s is None:
@@ -197,6 +205,17 @@ class App:
                 s.state, s.error, s.phase = "error", payload, ""
             else:
                 self._show(s, payload)
+
+    def _lost_worker(self) -> None:
+        """The worker died (killed, out of memory, a crash in native code): its runs fail in their pages
+        and a new worker takes the next ones."""
+        code = self.worker.exitcode
+        for s in list(self.sessions.values()):
+            if s.state in ("queued", "running"):
+                s.state, s.phase = "error", ""
+                s.error = (f"the worker process ended during the run (exit code {code}); a new one was started: "
+                           "press Reconstruct to run again")
+        self._start_worker()
 
     def _show(self, s: Session, result: dict) -> None:
         """A finished run: its result in a new viewer (the previous one of this tab stops)."""
@@ -212,6 +231,7 @@ class App:
 
     def close(self) -> None:
         """End the worker (a run in progress ends with it), then remove what it left unfinished."""
+        self.closing = True
         if self.worker.is_alive():
             self.worker.kill()
         self.worker.join()
