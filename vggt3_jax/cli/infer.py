@@ -16,6 +16,7 @@ import time
 
 from vggt3_jax.checkpoints.names import DEMO_DIR, DEMO_NAME  # the bundled model/ and example/ (vggt3_jax/demo)
 from vggt3_jax.cli import console
+from vggt3_jax.cli import frame as frame_cli
 from vggt3_jax.cli.app import add_parser as add_app_parser
 from vggt3_jax.cli.app import cmd_app
 from vggt3_jax.cli.common import (
@@ -76,6 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
                                         "the predicted ones")
     r.add_argument("--focal-px", type=float, help="known focal length in original pixels (principal point at "
                                                   "the image centre); like --intrinsics")
+    frame_cli.add_args(r)
     q = sub.add_parser("localize", help="poses of new images in a reconstructed scene")
     q.add_argument("images", nargs="+")
     q.add_argument("--scene", required=True, help="a reconstruction folder (with scene.npz) or a scene .npz")
@@ -172,6 +174,7 @@ def cmd_reconstruct(args) -> int:
     if not 0 <= args.conf_percentile <= 100:
         raise UsageError(f"--conf-percentile {args.conf_percentile}: expected a percentile in [0, 100]")
     _check_camera_args(args)
+    frame_cli.check(args)
     opts, _, _ = exec_options(args), _size(args.size), _fps(args.fps)
     files, _ = list_inputs(args.inputs)  # bad paths are reported before any model is loaded
     export.check_writable(args.output, args.overwrite, inputs=files)
@@ -182,7 +185,7 @@ def cmd_reconstruct(args) -> int:
     if args.out_of_core and opts.stream_chunk is None and model.config.is_ttt:
         opts = opts.replace(stream_chunk="auto")
     run = dict(mode=args.mode, fps=args.fps, size=args.size)
-    save = dict(conf_percentile=args.conf_percentile, source=args.points)
+    save = dict(conf_percentile=args.conf_percentile, source=args.points, flags=args)
     if args.out_of_core:
         summary = _out_of_core(model, files, opts, args, run, save)
     else:
@@ -228,7 +231,10 @@ def _run(fn, model, files, opts, **kw):
     return rec
 
 
-def _save(rec, folder: str, shown: str, **kw) -> dict:
+def _save(rec, folder: str, shown: str, flags=None, **kw) -> dict:
+    if flags is not None:  # --poses, --shared-camera, --depth-size: their last steps (cli/frame.py)
+        rec = frame_cli.before_save(rec, flags)
+        kw.update(frame_cli.save_options(flags))
     t = time.perf_counter()
     summary = rec.save(folder, **kw)
     console.say(f"saved {_views(summary['views'])} -> {shown} in {time.perf_counter() - t:.1f} s")
@@ -265,8 +271,9 @@ def _cameras(rec, args, model):
         if len(rec.frames) < 2:
             console.say("bundle adjustment needs at least 2 views: skipped")
             return rec if K is None else rec.with_intrinsics(K)
+        rec, given = frame_cli.aligned(rec, args)  # --poses first: BA holds them fixed in their frame
         t = time.perf_counter()
-        rec = rec.refine(model, intrinsics=K, progress=console.progress())  # the track head's tracks if it has one
+        rec = frame_cli.refine(rec, model, args, given, intrinsics=K, progress=console.progress())
         for line in rec.refine_report.lines():
             console.say(line)
         console.say(f"bundle adjustment took {time.perf_counter() - t:.1f} s")

@@ -88,11 +88,33 @@ def write_depth_pngs(folder: str, depth: np.ndarray, names: list[str]) -> list[f
     return scales
 
 
-def write_colmap(folder: str, names, orig_hw, K_orig, extrinsic, xyz, rgb, uv_orig, view_idx):
+CAMERA_MODELS = ("PINHOLE", "SIMPLE_RADIAL", "OPENCV")
+
+
+def camera_params(model: str, K) -> list[float]:
+    """COLMAP parameters of `model` for a pinhole K, zero distortion: PINHOLE fx fy cx cy, SIMPLE_RADIAL
+    f cx cy k (f the mean of fx and fy), OPENCV fx fy cx cy k1 k2 p1 p2."""
+    fx, fy, cx, cy = (float(v) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+    if model == "PINHOLE":
+        return [fx, fy, cx, cy]
+    if model == "SIMPLE_RADIAL":
+        return [(fx + fy) / 2, cx, cy, 0.0]
+    if model == "OPENCV":
+        return [fx, fy, cx, cy, 0.0, 0.0, 0.0, 0.0]
+    raise ValueError(f"camera model {model!r}: expected one of {', '.join(CAMERA_MODELS)}")
+
+
+def write_colmap(folder: str, names, orig_hw, K_orig, extrinsic, xyz, rgb, uv_orig, view_idx,
+                 camera_model: str = "PINHOLE", shared: bool = False, params: dict | None = None):
     """A COLMAP sparse model (cameras, images, points3D; pycolmap's binary format) at the original
-    image sizes: one PINHOLE camera per image, each 3-D point observed by the pixel it came from."""
+    image sizes, each 3-D point observed by the pixel it came from. One `camera_model` camera per image
+    (zero distortion), or with `shared` one for all (view 0's; every image must have its size).
+    params: {view index: the model's parameters} where something estimated them (bundle adjustment)."""
     import pycolmap
 
+    camera_params(camera_model, K_orig[0])  # the model name checked before anything is written
+    if shared and len({tuple(hw) for hw in orig_hw}) > 1:
+        raise ValueError("shared camera: the images have different sizes; one camera needs images of one size")
     os.makedirs(folder, exist_ok=True)
     rec = pycolmap.Reconstruction()
     keypoints = [[] for _ in names]
@@ -102,11 +124,13 @@ def write_colmap(folder: str, names, orig_hw, K_orig, extrinsic, xyz, rgb, uv_or
         keypoints[v].append(uv)
     for i, name in enumerate(names):
         K, (h, w) = K_orig[i], orig_hw[i]
-        cam = pycolmap.Camera(model="PINHOLE", width=int(w), height=int(h),
-                              params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], camera_id=i + 1)
-        rec.add_camera_with_trivial_rig(cam)
+        cam_id = 1 if shared else i + 1
+        if not shared or i == 0:
+            p = (params or {}).get(i) or camera_params(camera_model, K)
+            cam = pycolmap.Camera(model=camera_model, width=int(w), height=int(h), params=list(p), camera_id=cam_id)
+            rec.add_camera_with_trivial_rig(cam)
         kp = np.asarray(keypoints[i], np.float64).reshape(-1, 2)
-        image = pycolmap.Image(name=name, keypoints=kp, camera_id=i + 1, image_id=i + 1)
+        image = pycolmap.Image(name=name, keypoints=kp, camera_id=cam_id, image_id=i + 1)
         pose = pycolmap.Rigid3d(pycolmap.Rotation3d(np.asarray(extrinsic[i][:, :3], np.float64)),
                                 np.asarray(extrinsic[i][:, 3], np.float64))
         rec.add_image_with_trivial_frame(image, pose)

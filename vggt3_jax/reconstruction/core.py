@@ -3,16 +3,20 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 
 import numpy as np
 
-from vggt3_jax.data.images import InputError
-from vggt3_jax.data.preprocess import intrinsics_to_original
+from vggt3_jax.data.images import Frame, InputError
+from vggt3_jax.data.preprocess import intrinsics_to_model, intrinsics_to_original
 from vggt3_jax.io import export, store
 from vggt3_jax.io.sink import open_predictions, read_frames, write_frames
-from vggt3_jax.reconstruction.ba.refine import refine, with_intrinsics
+from vggt3_jax.reconstruction import blocks, resample
+from vggt3_jax.reconstruction.ba.refine import refine
 from vggt3_jax.reconstruction.ba.tracks import model_tracker
+from vggt3_jax.reconstruction.frame import PoseAlignment, in_frame
+from vggt3_jax.reconstruction.intrinsics import check_intrinsics, shared_intrinsics
 from vggt3_jax.runtime.localization import Scene
 
 LAZY_MAX_POINTS = 10_000_000  # points.ply / scene.glb of an on-disk reconstruction (save's max_points)
@@ -32,6 +36,8 @@ class Reconstruction:
     refine_report: object = None  # the RefineReport of bundle adjustment, when `refine` made this one
     folder: str | None = None  # the predictions/ folder of an on-disk (out-of-core) reconstruction
     cameras_before_ba: tuple | None = None  # (extrinsic, intrinsic) the model predicted, after `refine`
+    alignment: PoseAlignment | None = None  # how `in_frame` put it into the frame of given poses
+    model_input: tuple | None = None  # (frames, (H, W)) of the model input, once `at_original_size` resampled
 
     @classmethod
     def open(cls, folder: str) -> Reconstruction:
@@ -44,11 +50,15 @@ class Reconstruction:
         if os.path.isfile(before):
             with np.load(before) as z:
                 kw["cameras_before_ba"] = (z["extrinsic"], z["intrinsic"])
+        if os.path.isfile(os.path.join(folder, "pose_alignment.json")):
+            with open(os.path.join(folder, "pose_alignment.json")) as f:
+                kw["alignment"] = PoseAlignment(**json.load(f))
         if os.path.isfile(os.path.join(pred, "frames.json")):
-            return cls(open_predictions(pred), read_frames(pred), folder=os.path.abspath(pred), **kw)
+            return cls(open_predictions(pred), read_frames(pred), folder=os.path.abspath(pred),
+                       model_input=_model_input(pred), **kw)
         if os.path.isfile(pred + ".npz") and os.path.isfile(os.path.join(folder, "frames.json")):
             with np.load(pred + ".npz") as z:
-                return cls({k: z[k] for k in z.files}, read_frames(folder), **kw)
+                return cls({k: z[k] for k in z.files}, read_frames(folder), model_input=_model_input(folder), **kw)
         raise InputError(f"{folder}: no predictions/ (with frames.json) or predictions.npz and frames.json; "
                          "expected a folder written by `infer.py reconstruct` or `Reconstruction.save`")
 
@@ -67,8 +77,30 @@ class Reconstruction:
         return dataclasses.replace(out, refine_report=report, cameras_before_ba=before)
 
     def with_intrinsics(self, K_orig) -> Reconstruction:
-        """Known intrinsics ([3, 3] or [S, 3, 3], original image size) in place of the predicted ones."""
-        return with_intrinsics(self, K_orig)
+        """Known intrinsics ([3, 3] or [S, 3, 3], original image size) in place of the predicted ones (the
+        points from depth follow; an on-disk reconstruction a block of views at a time)."""
+        K_orig = check_intrinsics(K_orig, len(self.frames))
+        K = np.stack([intrinsics_to_model(k, f) for k, f in zip(K_orig, self.frames)])
+        return blocks.with_cameras(self, self.extrinsic, K)
+
+    def with_shared_camera(self) -> Reconstruction:
+        """One camera for every view (e.g. a video): the per-view intrinsics' median, at the original size
+        (every original image must have the same size); `refine(shared_camera=True)` fits one instead."""
+        return self.with_intrinsics(shared_intrinsics(self.intrinsic_original, self.frames))
+
+    def in_frame(self, poses, seed: int = 0) -> Reconstruction:
+        """This reconstruction in the frame and scale of known camera-from-world poses: a COLMAP model or
+        images.txt, a nerfstudio transforms.json, JSON {image name: 3×4 / 4×4}, or that dict itself, for
+        any subset of the views (at least 2). A robust Sim(3) from the predicted to the given camera
+        centres maps every camera, depth (× its scale) and point; the views with given poses take them
+        exactly. `.alignment` reports the fit (`vggt3_jax.reconstruction.frame`)."""
+        return in_frame(self, poses, seed)
+
+    def at_original_size(self) -> Reconstruction:
+        """Depth, confidences and points in each original image's pixel frame (crop / pad undone; removed
+        regions NaN depth, zero confidence; `vggt3_jax.reconstruction.resample`), intrinsics with them.
+        Apply it last: bundle adjustment and `in_frame` work at the model's size."""
+        return resample.at_original_size(self)
 
     @property
     def extrinsic(self) -> np.ndarray:
@@ -163,26 +195,32 @@ class Reconstruction:
         return store.views(self.predictions["depth"], i, i + 1)[0, ..., 0]
 
     def to_colmap(self, out_dir: str, conf_percentile: float = 50.0, source: str = "depth",
-                  max_points: int = 100_000, seed: int = 0):
-        """A COLMAP sparse model (for Gaussian splatting) with intrinsics at the original image sizes."""
+                  max_points: int = 100_000, seed: int = 0, camera_model: str = "PINHOLE",
+                  shared_camera: bool = False):
+        """A COLMAP sparse model (for Gaussian splatting) with intrinsics at the original image sizes:
+        camera_model PINHOLE, SIMPLE_RADIAL or OPENCV (distortion as bundle adjustment fitted it, else 0),
+        one camera per view or, shared_camera, one for all (`export.write_colmap`)."""
         with export.staged_output(out_dir) as tmp:
-            rec = self._colmap(tmp, conf_percentile, source, max_points, seed)
+            rec = self._colmap(tmp, conf_percentile, source, max_points, seed, camera_model, shared_camera)
         return rec
 
-    def _colmap(self, folder, conf_percentile, source, max_points, seed):
+    def _colmap(self, folder, conf_percentile, source, max_points, seed, camera_model="PINHOLE", shared=False):
         xyz, rgb, idx = self.points(conf_percentile, source, with_index=True, max_points=max_points, seed=seed)
         f = [self.frames[i] for i in idx[:, 0]]
         uv = np.stack([[(u - fr.offset_xy[0]) * fr.scale_xy[0], (v - fr.offset_xy[1]) * fr.scale_xy[1]]
                        for (_, v, u), fr in zip(idx, f)]) if len(idx) else np.zeros((0, 2))
         return export.write_colmap(folder, self.names, [fr.orig_hw for fr in self.frames], self.intrinsic_original,
-                                   self.extrinsic, xyz, rgb, uv, idx[:, 0])
+                                   self.extrinsic, xyz, rgb, uv, idx[:, 0], camera_model, shared,
+                                   _fitted(self.refine_report, self.names, camera_model))
 
     def save(self, out_dir: str, conf_percentile: float = 50.0, source: str = "depth", overwrite: bool = False,
-             max_points: int | None = None) -> dict:
+             max_points: int | None = None, camera_model: str = "PINHOLE", shared_camera: bool = False) -> dict:
         """All outputs into `out_dir`, written atomically: predictions.npz (predictions/ for an on-disk
         reconstruction), frames.json, points.ply, scene.glb, sparse/0/ (COLMAP) beside images/ (the
         original images), transforms.json (nerfstudio), depth/ (16-bit PNG + preview), cameras.json,
-        scene.npz (TTT models), bundle_adjustment.json and cameras_before_ba.npz (after `refine`).
+        scene.npz (TTT models), bundle_adjustment.json and cameras_before_ba.npz (after `refine`),
+        pose_alignment.json (after `in_frame`). camera_model, shared_camera: the COLMAP model's cameras
+        (`to_colmap`).
 
         A non-empty `out_dir` is refused unless overwrite, which replaces it whole (never a mix of two
         runs' files; the old folder stays until the new one is complete). The folder an on-disk
@@ -190,25 +228,28 @@ class Reconstruction:
         all points; LAZY_MAX_POINTS for an on-disk reconstruction)."""
         if self.folder is not None and max_points is None:
             max_points = LAZY_MAX_POINTS
+        cams = (camera_model, shared_camera)
         if self.folder is not None and os.path.abspath(out_dir) == os.path.dirname(self.folder):
             with export.staged_output(out_dir) as tmp:
-                return self._write(tmp, out_dir, conf_percentile, source, max_points)
+                out = self._write(tmp, out_dir, conf_percentile, source, max_points, cams)
+            self._adopt_derived()
+            return out
         export.check_writable(out_dir, overwrite)
         with export.replaced_dir(out_dir, overwrite=True) as tmp:
-            return self._write(tmp, out_dir, conf_percentile, source, max_points)
+            return self._write(tmp, out_dir, conf_percentile, source, max_points, cams)
 
-    def _write(self, tmp, out_dir, conf_percentile, source, max_points) -> dict:
+    def _write(self, tmp, out_dir, conf_percentile, source, max_points, cams=("PINHOLE", False)) -> dict:
         p = self.predictions
         if self.folder is None:
             np.savez(os.path.join(tmp, "predictions.npz"), **{k: p[k] for k in NPZ_KEYS if k in p})
-            write_frames(tmp, self.frames)
+            self._write_frames(tmp)
         else:
             self._write_predictions(os.path.join(tmp, "predictions"), out_dir)
         xyz, rgb = self.points(conf_percentile, source, max_points=max_points)
         export.write_ply(os.path.join(tmp, "points.ply"), xyz, rgb)
         export.write_glb(os.path.join(tmp, "scene.glb"), xyz, rgb, self.extrinsic, self.intrinsic,
                          p["images"].shape[-2:])
-        self._colmap(os.path.join(tmp, "sparse", "0"), conf_percentile, source, 100_000, 0)
+        self._colmap(os.path.join(tmp, "sparse", "0"), conf_percentile, source, 100_000, 0, *cams)
         export.write_original_images(os.path.join(tmp, "images"), self.frames, p["images"])
         export.write_json(os.path.join(tmp, "transforms.json"),
                           export.transforms_json(self.names, [f.orig_hw for f in self.frames],
@@ -220,6 +261,8 @@ class Reconstruction:
             self.scene.save(os.path.join(tmp, "scene.npz"))
         if self.refine_report is not None:
             export.write_json(os.path.join(tmp, "bundle_adjustment.json"), self.refine_report.to_json())
+        if self.alignment is not None:
+            export.write_json(os.path.join(tmp, "pose_alignment.json"), self.alignment.to_json())
         if self.cameras_before_ba is not None:  # the viewer's predicted / refined toggle
             ext, K = self.cameras_before_ba
             np.savez(os.path.join(tmp, "cameras_before_ba.npz"), extrinsic=ext, intrinsic=K)
@@ -227,35 +270,81 @@ class Reconstruction:
 
     def _write_predictions(self, folder, out_dir):
         """predictions/ of an on-disk reconstruction: its files linked (or copied) unless they are
-        already there, arrays changed since (known intrinsics, BA) written anew."""
+        already there, arrays changed since (known intrinsics, BA, `in_frame`, `at_original_size`:
+        in predictions/.derived/, or in memory) written anew."""
         import shutil
 
         os.makedirs(folder, exist_ok=True)
         own = os.path.abspath(out_dir) == os.path.dirname(self.folder)
         for k, v in self.predictions.items():
             dst = os.path.join(folder, k + ".npy")
-            if store.is_lazy(v) and not (own and os.path.dirname(v.path) == self.folder):
+            if store.is_lazy(v) and not (own and v.path == os.path.join(self.folder, k + ".npy")):
                 try:
                     os.link(v.path, dst)
                 except OSError:
                     shutil.copyfile(v.path, dst)
             elif not store.is_lazy(v) and k in NPZ_KEYS:
                 np.save(dst, np.asarray(v))
-        if not own:
-            write_frames(folder, self.frames)
+        self._write_frames(folder)
+
+    def _adopt_derived(self):
+        """After a save into its own folder: the arrays read from predictions/.derived/ are now in
+        predictions/ (linked there), so read them there and drop .derived/."""
+        import shutil
+
+        derived = blocks.derived_dir(self)
+        for k, v in self.predictions.items():
+            if store.is_lazy(v) and os.path.dirname(v.path) == derived:
+                self.predictions[k] = store.DiskArray(os.path.join(self.folder, k + ".npy"))
+        shutil.rmtree(derived, ignore_errors=True)
+
+    def _write_frames(self, folder):
+        write_frames(folder, self.frames)
+        if self.model_input is not None:  # the model's own frames beside the original-size ones
+            frames, hw = self.model_input
+            path = os.path.join(folder, "frames.json")
+            with open(path) as f:
+                d = json.load(f)
+            d.update(model_frames=[dataclasses.asdict(f) for f in frames], model_size_hw=list(hw))
+            export.write_json(path, d)
 
     def _cameras_json(self, depth_scales) -> dict:
         c2w = np.linalg.inv(np.concatenate([self.extrinsic, np.tile([[[0, 0, 0, 1]]], (len(self.frames), 1, 1))], 1))
+        frames, hw = self.model_input or (self.frames, self.predictions["images"].shape[-2:])
+        K_orig = self.intrinsic_original
         views = []
         for i, f in enumerate(self.frames):
             views.append(dict(name=f.name, source=f.source, original_size_hw=list(f.orig_hw),
-                              model_size_hw=list(self.predictions["images"].shape[-2:]),
-                              intrinsic=self.intrinsic_original[i].tolist(), intrinsic_model=self.intrinsic[i].tolist(),
+                              model_size_hw=list(hw), depth_size_hw=list(self.predictions["images"].shape[-2:]),
+                              intrinsic=K_orig[i].tolist(),
+                              intrinsic_model=intrinsics_to_model(K_orig[i], frames[i]).tolist(),
                               cam_from_world=self.extrinsic[i].tolist(), world_from_cam=c2w[i].tolist(),
                               depth_png_scale=depth_scales[i]))
+        world = ("world = first camera's frame, scene scale normalised (not metric)" if self.alignment is None else
+                 f"world = the frame and units of the given poses ({self.alignment.source})")
+        size = ("depth maps at the model's input size" if self.model_input is None else
+                "depth maps at the original image size (top-left h×w of each)")
         return {"convention": "OpenCV camera axes; cam_from_world maps world points to camera coordinates; "
-                              "world = first camera's frame, scene scale normalised (not metric); "
-                              "depth = png value × depth_png_scale", "views": views}
+                              f"{world}; {size}; depth = png value × depth_png_scale", "views": views}
+
+
+def _model_input(folder: str):
+    """(model frames, model size) from frames.json where `at_original_size` wrote them, else None."""
+    with open(os.path.join(folder, "frames.json")) as f:
+        d = json.load(f)
+    if "model_frames" not in d:
+        return None
+    return [Frame(**{k: tuple(v) if isinstance(v, list) else v for k, v in m.items()}) for m in d["model_frames"]], \
+        tuple(d["model_size_hw"])
+
+
+def _fitted(report, names, camera_model: str) -> dict | None:
+    """{view index: COLMAP parameters} that bundle adjustment fitted in `camera_model` (its report's
+    `cameras`: name -> {"model", "params"}, original pixels), distortion included."""
+    cams = getattr(report, "cameras", None) or {}
+    out = {i: list(cams[n]["params"]) for i, n in enumerate(names)
+           if isinstance(cams.get(n), dict) and cams[n].get("model") == camera_model}
+    return out or None
 
 
 def check_finite(preds: dict):

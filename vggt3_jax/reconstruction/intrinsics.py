@@ -88,3 +88,27 @@ def from_focal(focal_px: float, frames) -> np.ndarray:
         raise InputError(f"--focal-px {focal_px}: expected a positive focal length in pixels")
     return np.stack([np.array([[focal_px, 0, w / 2], [0, focal_px, h / 2], [0, 0, 1]])
                      for h, w in (f.orig_hw for f in frames)])
+
+
+def check_intrinsics(K_orig, n: int) -> np.ndarray:
+    """[n, 3, 3] float64 from a shared [3, 3] or per-view [n, 3, 3]; finite, positive focal lengths."""
+    K_orig = np.asarray(K_orig, np.float64)
+    if K_orig.shape == (3, 3):
+        K_orig = np.broadcast_to(K_orig, (n, 3, 3))
+    if K_orig.shape != (n, 3, 3) or not np.isfinite(K_orig).all() or (K_orig[:, [0, 1], [0, 1]] <= 0).any():
+        raise ValueError(f"intrinsics must be finite [3, 3] or [{n}, 3, 3] with positive focal lengths; got shape "
+                         f"{K_orig.shape}")
+    return K_orig
+
+
+def shared_intrinsics(K_orig, frames) -> np.ndarray:
+    """One camera for every view: the element-wise median of the views' K [S, 3, 3] (original size),
+    repeated; every original image must have the same size."""
+    sizes = sorted({tuple(f.orig_hw) for f in frames})
+    if len(sizes) > 1:
+        raise InputError(f"--shared-camera: the images have {len(sizes)} different sizes "
+                         f"({', '.join(f'{w}×{h}' for h, w in sizes[:4])}); one camera needs images of one size")
+    K = np.median(np.asarray(K_orig, np.float64), axis=0)
+    K[[0, 1, 2, 2, 1], [1, 0, 0, 1, 0]] = 0.0
+    K[2, 2] = 1.0
+    return np.broadcast_to(K, (len(frames), 3, 3)).copy()
