@@ -198,6 +198,19 @@ def test_upload_limit_and_separate_tabs(app):
     assert "/no/such/checkpoint" in done["error"] and "internal error" not in done["error"]
 
 
+def test_bad_flags_are_one_line_and_exit_2(capsys):
+    from vggt3_jax.cli import infer
+
+    for argv, line in ((["--size", "15"], "--size 15: expected a positive multiple of 14"),
+                       (["--max-upload-mb", "0"], "--max-upload-mb 0: expected a positive number of megabytes")):
+        assert infer.main(["app", *argv]) == 2
+        assert line in capsys.readouterr().err
+    # the vggt3-app console script is `infer.py app`
+    run = subprocess.run([sys.executable, "-c", "from vggt3_jax.cli.entry import app; app()", "--port", "70000"],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 2 and "--port 70000: expected a port number in 0-65535" in run.stderr
+
+
 @pytest.fixture(scope="module")
 def finished(app, browser):
     """Three shared photos uploaded and reconstructed in the page: (session id, its folder)."""
