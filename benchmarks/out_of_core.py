@@ -1,10 +1,11 @@
 """Out-of-core VGG-T³ at thousands of views: seconds per view, host peak, device footprint and disk
 versus N, plus one kill and resume at the largest N.
 
-    python benchmarks/out_of_core.py                                     # tiny_ttt, N = 1,000 3,000 10,000
+    python benchmarks/out_of_core.py                                     # N = 1,000 3,000 10,000
     python benchmarks/out_of_core.py --views 200 400 --kill-at 400 --out /tmp/ooc.json
 
-Each N runs in a fresh process: the tiny VGG-T³ preset (random weights, 70 px) reconstructs the first
+Each N runs in a fresh process: the bundled demo model (the tiny VGG-T³ preset, trained: random weights
+predict infinite focal lengths, which the run refuses; 70 px) reconstructs the first
 N of a folder of synthetic photos (a textured pan, PNG) with `reconstruct(output_dir=)`, views streamed
 --chunk at a time, after a warm-up run on 2 minibatches that compiles every step (the minibatch shape
 is the same at every N). Measured around the timed run: wall seconds; the host's peak resident memory
@@ -81,13 +82,12 @@ def child(args) -> dict:
     """One run at N views (in its own process)."""
     import vggt3_jax
 
-    model = vggt3_jax.build_model("tiny_ttt")
+    model = vggt3_jax.load_model("demo")
     paths = write_views(args.images, args.n, args.size)[: args.n]
     run = dict(size=args.size, stream_chunk=args.chunk)
     warm = args.out + ".warm"
-    if not os.path.exists(args.out + f".{'vggt3-run'}"):  # a resumed run compiles as part of what it costs
-        vggt3_jax.reconstruct(model, paths[: 2 * args.chunk], output_dir=warm, overwrite=True, **run)
-        shutil.rmtree(warm)
+    vggt3_jax.reconstruct(model, paths[: 2 * args.chunk], output_dir=warm, overwrite=True, **run)
+    shutil.rmtree(warm)
     with open("/proc/self/clear_refs", "w") as f:
         f.write("5")  # reset VmHWM to the current resident size
     rss0, stats, disk = _status("VmRSS:"), {}, _DiskPeak(args.out)
