@@ -166,6 +166,11 @@ def test_a_text_file_named_jpg_is_refused_in_the_page(app, browser, tmp_path):
     assert the_app.sessions[sid].uploads == {}  # refused, and nothing kept of it
     assert not os.listdir(os.path.join(the_app.sessions[sid].folder, "uploads"))
     assert json.load(urllib.request.urlopen(f"{url}/api/status?session={sid}"))["state"] == "idle"  # still up
+    browser.execute_script("""const dt = new DataTransfer();  // a file dropped on the box, as a user drops it
+        dt.items.add(new File(["<html></html>"], "dropped.png"));
+        document.getElementById('drop').dispatchEvent(new DragEvent('drop', {dataTransfer: dt, bubbles: true}));""")
+    _wait(lambda: "dropped.png" in _text(browser, "#error"), what="the dropped file's error")
+    assert "dropped.png: not a PNG file (it holds text); expected a PNG image" in _text(browser, "#error")
 
 
 def test_upload_limit_and_separate_tabs(app):
