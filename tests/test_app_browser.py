@@ -194,6 +194,10 @@ def test_upload_limit_and_separate_tabs(app):
         the_app.max_upload = limit
     assert "w.png:" in err and "--max-upload-mb" in err
     assert call("PUT", f"/api/upload?session={a}&name=x.txt", b"hi")["error"].startswith("x.txt: not an image")
+    assert call("PUT", f"/api/upload?session={a}&name=v.png", b"hi")["error"].startswith("v.png: not a PNG")
+    with open(the_app.sessions[a].uploads["v.png"], "rb") as f:
+        assert f.read() == photo  # the good file of that name stays
+    assert sorted(os.listdir(os.path.dirname(the_app.sessions[a].uploads["v.png"]))) == ["v.png"]
     assert call("PUT", f"/api/upload?session={a}&name=clip.mp4", b"hi")["error"] == \
         "clip.mp4: not a readable video; expected a video OpenCV can decode"
     assert call("PUT", f"/api/upload?session={a}&name=../../up.png", photo)["uploads"] == ["up.png", "v.png"]

@@ -160,7 +160,9 @@ class App:
                              f"{(used + length) / 1e6:.1f} MB; the server takes at most "
                              f"{self.max_upload / 1e6:g} MB (--max-upload-mb)")
         path = os.path.join(s.folder, "uploads", name)
-        with atomic_file(path, "wb") as f:
+        # checked under a hidden name of its own: a bad file never replaces a good one of the same name
+        staged = os.path.join(s.folder, "uploads", f".checking-{secrets.token_hex(4)}-{name}")
+        with atomic_file(staged, "wb") as f:
             left = length
             while left > 0:
                 data = body.read(min(CHUNK, left))
@@ -169,10 +171,11 @@ class App:
                 f.write(data)
                 left -= len(data)
         try:
-            check_upload(path, name)
-        except InputError:
-            os.unlink(path)
-            raise
+            check_upload(staged, name)
+            os.replace(staged, path)
+        finally:
+            if os.path.exists(staged):
+                os.unlink(staged)
         s.uploads[name] = path
         return name
 
