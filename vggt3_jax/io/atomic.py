@@ -177,7 +177,8 @@ def resumable_dir(path: str, overwrite: bool, fingerprint: dict, inputs=(), rest
     try:
         yield staging.path, record
         raise_if_interrupted()
-        os.remove(record.path)  # the record goes first: killed before the commit, the run starts over
+        with contextlib.suppress(FileNotFoundError):  # the record goes first: killed before the commit,
+            os.remove(record.path)  # the run starts over
         folders.commit(staging, overwrite)
     except BaseException as e:
         if isinstance(e, KeyboardInterrupt) or (isinstance(e, OSError) and e.errno in DISK_ERRNOS):
