@@ -171,8 +171,8 @@ def test_cli_round_trip_on_templering_ground_truth(tmp_path):
     poses = tmp_path / "gt.json"
     poses.write_text(json.dumps({n: e.tolist() for n, e in zip(names, gt)}))
     out = tmp_path / "out"
-    assert main([*paths, "--poses", str(poses), "--shared-camera", "--camera-model", "OPENCV",
-                 "--output", str(out), "-q"]) == 0
+    assert main([*paths, "--poses", str(poses), "--ba", "--shared-camera", "--camera-model", "OPENCV",
+                 "--output", str(out), "-q"]) == 0  # BA holds every given pose fixed, fits one OPENCV camera
     rec = Reconstruction.open(str(out))
     cams = json.load(open(out / "cameras.json"))["views"]
     tf = json.load(open(out / "transforms.json"))["frames"]
@@ -185,6 +185,13 @@ def test_cli_round_trip_on_templering_ground_truth(tmp_path):
         assert rel_err(np.linalg.inv(c2w)[:3], gt[i]) < 1e-6
         assert rel_err(by_name[n], gt[i]) < 1e-6
     assert len(model.cameras) == 1 and model.cameras[1].model.name == "OPENCV"
+    fitted = json.load(open(out / "bundle_adjustment.json"))["cameras"]
+    if fitted:  # the distortion BA fitted goes into sparse/0 and transforms.json, else zero
+        k = fitted[names[0]]["params"]
+        np.testing.assert_allclose(model.cameras[1].params, k, rtol=1e-9)
+        assert [tf[0][c] for c in ("k1", "k2", "p1", "p2")] == pytest.approx(k[4:])
+    else:
+        assert np.all(model.cameras[1].params[4:] == 0)
     align = json.load(open(out / "pose_alignment.json"))
     assert align["given"] == names and align["scale"] > 0
     # depth in the poses' units: the model's own depth times the Sim(3)'s scale (the toy demo model's

@@ -187,15 +187,23 @@ def _write_rgb(path: str, rgb01: np.ndarray):
         raise OSError(f"{path}: could not be written")
 
 
-def transforms_json(names, orig_hw, K_orig, extrinsic) -> dict:
+def distortion_coeffs(model: str, params) -> dict:
+    """nerfstudio's OPENCV coefficients (k1, k2, p1, p2) of a COLMAP camera's parameters."""
+    k = {"SIMPLE_RADIAL": {"k1": 3}, "RADIAL": {"k1": 3, "k2": 4},
+         "OPENCV": {"k1": 4, "k2": 5, "p1": 6, "p2": 7}}.get(model, {})
+    return {"k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0} | {n: float(params[i]) for n, i in k.items()}
+
+
+def transforms_json(names, orig_hw, K_orig, extrinsic, distortion: dict | None = None) -> dict:
     """nerfstudio's transforms.json: per frame the camera-to-world matrix in OpenGL axes (x right, y up,
-    z back) and intrinsics at the original image size (pixel centres at +½, as COLMAP)."""
+    z back) and intrinsics at the original image size (pixel centres at +½, as COLMAP); distortion
+    {view index: {k1, k2, p1, p2}} per frame where something estimated it (else 0)."""
     gl = np.diag([1.0, -1.0, -1.0, 1.0])
     frames = []
-    for name, (h, w), K, ext in zip(names, orig_hw, K_orig, extrinsic):
+    for i, (name, (h, w), K, ext) in enumerate(zip(names, orig_hw, K_orig, extrinsic)):
         c2w = np.linalg.inv(np.vstack([np.asarray(ext, np.float64), [0, 0, 0, 1]]))
         frames.append({"file_path": f"images/{name}", "transform_matrix": (c2w @ gl).tolist(),
                        "fl_x": float(K[0, 0]), "fl_y": float(K[1, 1]), "cx": float(K[0, 2]), "cy": float(K[1, 2]),
-                       "w": int(w), "h": int(h)})
+                       "w": int(w), "h": int(h), **(distortion or {}).get(i, {})})
     return {"camera_model": "OPENCV", "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0, "ply_file_path": "points.ply",
             "frames": frames}

@@ -253,7 +253,8 @@ class Reconstruction:
         export.write_original_images(os.path.join(tmp, "images"), self.frames, p["images"])
         export.write_json(os.path.join(tmp, "transforms.json"),
                           export.transforms_json(self.names, [f.orig_hw for f in self.frames],
-                                                 self.intrinsic_original, self.extrinsic))
+                                                 self.intrinsic_original, self.extrinsic,
+                                                 _coeffs(self.refine_report, self.names)))
         depths = (self.view_depth(i) for i in range(len(self.frames)))
         scales = export.write_depth_pngs(os.path.join(tmp, "depth"), depths, self.names)
         export.write_json(os.path.join(tmp, "cameras.json"), self._cameras_json(scales))
@@ -345,6 +346,13 @@ def _fitted(report, names, camera_model: str) -> dict | None:
     out = {i: list(cams[n]["params"]) for i, n in enumerate(names)
            if isinstance(cams.get(n), dict) and cams[n].get("model") == camera_model}
     return out or None
+
+
+def _coeffs(report, names) -> dict | None:
+    """{view index: nerfstudio distortion coefficients} of the cameras bundle adjustment fitted."""
+    cams = getattr(report, "cameras", None) or {}
+    return {i: export.distortion_coeffs(cams[n].get("model"), cams[n].get("params", ())) for i, n in enumerate(names)
+            if isinstance(cams.get(n), dict)} or None
 
 
 def check_finite(preds: dict):
