@@ -107,7 +107,7 @@ def test_overwrite_replaces_the_whole_output_folder(photos, ckpt, tmp_path, caps
     assert "holds files vggt3-jax did not write (mine.txt)" in capsys.readouterr().err
     assert (out / "mine.txt").exists() and len(os.listdir(out / "depth")) > 1
     (out / "mine.txt").unlink()
-    (out / "depth" / "view_0000.png").unlink()  # a run's own folder, changed inside, is still its own
+    (out / "depth" / sorted(os.listdir(out / "depth"))[0]).unlink()  # changed inside, still the run's own
     assert cli.main([*run, "--overwrite"]) == 0
     assert np.load(out / "predictions.npz")["depth"].shape[0] == 1
     assert len(json.loads((out / "cameras.json").read_text())["views"]) == 1
