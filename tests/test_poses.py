@@ -248,3 +248,22 @@ def test_cli_out_of_core_with_poses_at_the_original_size(tmp_path):
         assert rel_err(rec.extrinsic[i], gt[i]) < 1e-6
     np.testing.assert_allclose(json.load(open(out / "cameras.json"))["views"][0]["cam_from_world"], gt[0],
                                rtol=1e-6, atol=1e-6 * np.abs(gt[0]).max())
+
+
+@pytest.mark.slow
+def test_localize_answers_in_the_frame_the_scene_was_put_in(tmp_path):
+    import vggt3_jax
+    from vggt3_jax.checkpoints.names import DEMO_DIR
+    from vggt3_jax.cli.infer import main
+
+    example = os.path.join(DEMO_DIR, "example")
+    rec = vggt3_jax.reconstruct(vggt3_jax.load_model("demo"), example)
+    rec.save(str(tmp_path / "plain"))
+    rec.in_frame({i: TRUE.cameras(rec.extrinsic[i]) for i in (0, 2, 4, 6)}).save(str(tmp_path / "posed"))
+    query = os.path.join(example, "view_03.png")
+    for name in ("plain", "posed"):
+        assert main(["localize", query, "--scene", str(tmp_path / name), "-q"]) == 0
+    plain, posed = (json.load(open(tmp_path / n / "poses.json")) for n in ("plain", "posed"))
+    assert "the frame and units of the poses" in posed["frame"] and "scene's world" in plain["frame"]
+    want = TRUE.cameras(np.asarray(plain["queries"][0]["cam_from_world"]))
+    assert rel_err(posed["queries"][0]["cam_from_world"], want) < 1e-5

@@ -4,6 +4,7 @@ at_original_size, save(camera_model=, shared_camera=))."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 
 import numpy as np
@@ -82,8 +83,8 @@ def before_save(rec, args):
 
         given, _ = read_poses(args.poses, rec.names)
         moved = max(float(np.abs(rec.extrinsic[i] - g).max() / max(np.abs(g).max(), 1e-12)) for i, g in given.items())
-        if moved > 1e-6:
-            rec = rec.in_frame(args.poses)
+        if moved > 1e-6:  # the report stays the prediction's fit (localize maps the scene's frame by it)
+            rec = dataclasses.replace(rec.in_frame(args.poses), alignment=rec.alignment)
             console.say(f"bundle adjustment moved the given poses (by {moved:.2g} relative): aligned to them again")
     if args.shared_camera and not refined:
         rec = rec.with_shared_camera()
@@ -93,6 +94,22 @@ def before_save(rec, args):
         h, w = rec.predictions["images"].shape[-2:]
         console.say(f"depth, confidences and points resampled to the original image size (up to {w}×{h})")
     return rec
+
+
+def localized(ext, scene_path: str):
+    """(query cameras [n, 3, 4], their frame's description): in the frame of the poses the scene's
+    reconstruction was put in (pose_alignment.json beside scene.npz), else the scene's own."""
+    import json
+
+    from vggt3_jax.reconstruction.frame import Sim3
+
+    path = os.path.join(os.path.dirname(os.path.abspath(scene_path)), "pose_alignment.json")
+    if not os.path.isfile(path):
+        return ext, "the scene's world (its first mapping view)"
+    with open(path) as f:
+        a = json.load(f)
+    sim = Sim3(a["scale"], np.asarray(a["rotation"]), np.asarray(a["translation"]))
+    return sim.cameras(ext), f"the frame and units of the poses the scene was put in ({a['source']})"
 
 
 def save_options(args) -> dict:

@@ -312,15 +312,14 @@ def cmd_localize(args) -> int:
         preds = vggt3_jax.with_geometry(dict(model.query(scene, images, opts)))
     console.say(console.ran_line(_views(len(frames)), time.perf_counter() - t, c))
     check_finite({k: v for k, v in preds.items() if k != "pose_enc_list"})
-    c2w = np.asarray(vggt3_jax.closed_form_inverse_se3(preds["extrinsic"]))[0]
     out_dir = args.output or os.path.dirname(os.path.abspath(path))
     export.check_writable(out_dir)
-    ext, K = np.asarray(preds["extrinsic"])[0], np.asarray(preds["intrinsic"])[0]
+    ext, world = frame_cli.localized(np.asarray(preds["extrinsic"])[0], path)  # in --poses' frame if it had one
+    c2w, K = np.asarray(vggt3_jax.closed_form_inverse_se3(ext)), np.asarray(preds["intrinsic"])[0]
     poses = [dict(name=f.name, world_from_cam=c2w[i].tolist(), cam_from_world=ext[i].tolist(),
                   intrinsic_model=K[i].tolist()) for i, f in enumerate(frames)]
     with export.staged_output(out_dir) as tmp:
-        export.write_json(os.path.join(tmp, "poses.json"), {"frame": "the scene's world (its first mapping view)",
-                                                            "queries": poses})
+        export.write_json(os.path.join(tmp, "poses.json"), {"frame": world, "queries": poses})
     for p in poses:
         t = np.asarray(p["world_from_cam"])[:3, 3]
         console.say(f"{p['name']}: camera centre ({t[0]: .4f}, {t[1]: .4f}, {t[2]: .4f})")
