@@ -267,3 +267,25 @@ def test_localize_answers_in_the_frame_the_scene_was_put_in(tmp_path):
     assert "the frame and units of the poses" in posed["frame"] and "scene's world" in plain["frame"]
     want = TRUE.cameras(np.asarray(plain["queries"][0]["cam_from_world"]))
     assert rel_err(posed["queries"][0]["cam_from_world"], want) < 1e-5
+
+
+def test_cli_refuses_a_missing_poses_file_before_any_work(tmp_path, capsys):
+    from vggt3_jax.cli.infer import main
+
+    assert main(["--poses", str(tmp_path / "nope.json"), "--output", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].endswith("nope.json: no such file or folder; expected a COLMAP model, images.txt, "
+                            "transforms.json or JSON of camera-from-world per image name")
+    assert "Traceback" not in "\n".join(err) and not (tmp_path / "out").exists()
+
+
+@pytest.mark.slow
+def test_cli_names_unknown_images_and_writes_nothing(tmp_path, capsys):
+    from vggt3_jax.cli.infer import main
+
+    (tmp_path / "p.json").write_text(json.dumps({"view_00.png": np.eye(4).tolist(), "holiday.jpg": np.eye(4).tolist()}))
+    for ooc in ([], ["--out-of-core"]):
+        assert main(["--poses", str(tmp_path / "p.json"), "--output", str(tmp_path / "out"), "-q", *ooc]) == 2
+        err = capsys.readouterr().err
+        assert "poses for 1 image(s) not among the views: holiday.jpg" in err and "Traceback" not in err
+        assert not (tmp_path / "out").exists()
