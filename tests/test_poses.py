@@ -289,3 +289,28 @@ def test_cli_names_unknown_images_and_writes_nothing(tmp_path, capsys):
         err = capsys.readouterr().err
         assert "poses for 1 image(s) not among the views: holiday.jpg" in err and "Traceback" not in err
         assert not (tmp_path / "out").exists()
+
+
+def test_real_rgbd_clip_comes_out_in_metres():
+    """The HoloLens clip as a perfect model would predict it (ground-truth depth and cameras, in another
+    frame and scale, one camera wrong): given its ground-truth poses, depth comes out in metres."""
+    root = os.path.join(SHARED, "data", "dvmvs_hololens_000")
+    if not os.path.isdir(root):
+        pytest.skip(f"{root} not found: the posed sets live in the shared data folder (CI has it), not in the repo")
+    import cv2
+
+    sel = [ln.split() for ln in open(os.path.join(root, "frames_clip_0-29.txt")) if ln.strip()][:30:5]
+    c2w = np.loadtxt(os.path.join(root, "poses_all.txt")).reshape(-1, 4, 4)[[int(s[1]) for s in sel]]
+    gt = np.linalg.inv(c2w)[:, :3]
+    depth = np.stack([cv2.imread(os.path.join(root, "depth", s[0]), cv2.IMREAD_UNCHANGED) / 1000.0 for s in sel])
+    K = np.loadtxt(os.path.join(root, "K.txt"))
+    n, (h, w) = len(sel), depth.shape[1:]
+    ext = INV.cameras(gt)
+    ext[2] = F.Sim3(1.0, np.eye(3), np.array([0.2, 0.0, 0.1])).cameras(ext[2])
+    frames = [Frame(s[0], "<array>", (h, w), (0.0, 0.0), (1.0, 1.0)) for s in sel]
+    preds = {"images": np.zeros((n, 3, h, w), np.float32), "depth": (depth / TRUE.scale).astype(np.float32)[..., None],
+             "depth_conf": (depth > 0).astype(np.float32)}
+    rec = with_cameras(Reconstruction(preds, frames), ext, np.tile(K, (n, 1, 1)))
+    out = rec.in_frame({s[0]: g for s, g in zip(sel, gt)})
+    assert out.alignment.outliers == [sel[2][0]] and abs(out.alignment.scale - TRUE.scale) < 1e-6
+    assert rel_err(out.depth, depth) < 1e-6 and rel_err(out.extrinsic, gt) < 1e-6

@@ -4,8 +4,8 @@ A robust Sim(3) (x' = s·R·x + t) maps the predicted camera centres of the view
 given centres: pycolmap's LO-RANSAC (inliers: centres within INLIER_FRACTION of the given cameras' RMS
 spread about their mean), refitted by least squares (Umeyama) on the inliers. Where the centres cannot
 fix a rotation (two views, or centres on a line, e.g. a video walking straight), R is the robust mean of
-the per-view rotations that take each predicted camera's orientation to the given one, and s, t are the
-least-squares fit of the centres for that R. Every camera is mapped by the Sim(3), the views with given
+the per-view rotations that take each predicted camera's orientation to the given one, and s, t are
+those of the pair of views most others agree with (same inlier rule), refitted on its inliers. Every camera is mapped by the Sim(3), the views with given
 poses then take them exactly, depth is multiplied by s, the point head's points are mapped by the
 Sim(3) and the points from depth are unprojected again: all exports follow. On-disk reconstructions are
 transformed a block of views at a time (`blocks.with_cameras`).
@@ -132,10 +132,27 @@ def fit(pred_ext, given_ext, names: list[str], seed: int = 0):
             inl = np.ones(len(src), bool)
         return _least_squares(src[inl], dst[inl]), "ransac", inl
     rot = _mean_rotation(np.asarray(given_ext)[:, :, :3].transpose(0, 2, 1) @ np.asarray(pred_ext)[:, :, :3])
-    sim = _least_squares(src, dst, rot)
-    err = np.linalg.norm(sim.points(src) - dst, axis=-1)
-    inl = err <= max(INLIER_FRACTION * spread, 3 * np.median(err)) if len(src) > 2 else np.ones(len(src), bool)
-    return (_least_squares(src[inl], dst[inl], rot) if inl.sum() >= 2 else sim), "orientations", inl
+    inl = _pair_consensus(src @ rot.T, dst, INLIER_FRACTION * spread, seed)
+    return _least_squares(src[inl], dst[inl], rot), "orientations", inl
+
+
+def _pair_consensus(a, b, thresh: float, seed: int, most: int = 2000) -> np.ndarray:
+    """Inliers of the best scale and translation (b ≈ s·a + t) that two views fix, over all pairs (or
+    `most` drawn ones); every view where no pair has two inliers."""
+    n = len(a)
+    i, j = np.triu_indices(n, 1)
+    if len(i) > most:
+        pick = np.random.default_rng(seed).choice(len(i), most, replace=False)
+        i, j = i[pick], j[pick]
+    da, db = a[j] - a[i], b[j] - b[i]
+    norm = np.sum(da * da, -1)
+    ok = norm > 0
+    s = np.sum(da * db, -1)[ok] / norm[ok]
+    t = (b[i] + b[j])[ok] / 2 - s[:, None] * (a[i] + a[j])[ok] / 2
+    inl = np.linalg.norm(s[:, None, None] * a[None] + t[:, None] - b[None], axis=-1) <= thresh
+    if not len(inl) or inl.sum(1).max() < 2:
+        return np.ones(n, bool)
+    return inl[np.argmax(inl.sum(1))]
 
 
 def in_frame(rec, poses, seed: int = 0):
