@@ -122,3 +122,16 @@ def test_every_original_pixel_maps_back_inside_the_model_input(mode):
     assert np.isfinite(out.depth[0]).mean() > 0.95  # nothing cropped: (almost) every pixel valid
     y, x = np.meshgrid(np.arange(90), np.arange(160), indexing="ij")
     assert np.nanmax(np.abs(out.depth[0] - _plane(x, y)) / _plane(x, y)) < 0.02
+
+
+def test_view_blocks_give_the_same_arrays(monkeypatch):
+    from vggt3_jax.reconstruction import blocks
+
+    f0, d0, _ = _model_view((200, 100), "crop")
+    f1, d1, _ = _model_view((180, 90), "pad")
+    rec = _rec([f0, f1, f0], np.stack([d0, d1, d0 * 2]), np.ones((3, *d0.shape), np.float32))
+    whole = rec.at_original_size().in_frame({0: rec.extrinsic[0], 2: np.eye(3, 4) * [1, 1, 1, 0] + [0, 0, 0, 3]})
+    monkeypatch.setattr(blocks, "BLOCK_BYTES", 1)  # one view at a time
+    one = rec.at_original_size().in_frame({0: rec.extrinsic[0], 2: np.eye(3, 4) * [1, 1, 1, 0] + [0, 0, 0, 3]})
+    for k, v in whole.predictions.items():
+        np.testing.assert_array_equal(np.asarray(one.predictions[k]), np.asarray(v), err_msg=k)

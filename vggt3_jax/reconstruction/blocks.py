@@ -23,9 +23,13 @@ def derived_dir(rec) -> str | None:
     return None if rec.folder is None else os.path.join(rec.folder, DERIVED)
 
 
+BLOCK_BYTES = 2**28  # new arrays made at most this many bytes of views at a time (at least one view)
+
+
 def map_views(rec, fn, out_specs: dict, reads: tuple) -> dict:
     """{key: array} of the new arrays: fn(start, {key: block of `reads`}) -> {key: block} per block of
-    views; out_specs {key: (per-view shape, dtype)}."""
+    views (at most store.ROWS_PER_READ, and about BLOCK_BYTES of new arrays); out_specs {key: (per-view
+    shape, dtype)}."""
     s = len(rec.frames)
     folder = derived_dir(rec)
     if folder is not None:
@@ -35,8 +39,10 @@ def map_views(rec, fn, out_specs: dict, reads: tuple) -> dict:
                for k, (shape, dtype) in out_specs.items()}
     else:
         out = {k: np.empty((s, *shape), dtype) for k, (shape, dtype) in out_specs.items()}
-    for a in range(0, s, store.ROWS_PER_READ):
-        e = min(a + store.ROWS_PER_READ, s)
+    per_view = sum(int(np.prod(shape)) * np.dtype(dt).itemsize for shape, dt in out_specs.values())
+    rows = max(1, min(store.ROWS_PER_READ, BLOCK_BYTES // max(per_view, 1)))
+    for a in range(0, s, rows):
+        e = min(a + rows, s)
         blocks = fn(a, {k: store.views(rec.predictions[k], a, e) for k in reads if k in rec.predictions})
         for k, v in blocks.items():
             if folder is not None:
