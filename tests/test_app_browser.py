@@ -183,6 +183,10 @@ def test_upload_limit_and_separate_tabs(app):
             return json.load(e)
 
     a, b = (call("POST", "/api/session")["session"] for _ in range(2))
+    rebound = urllib.request.Request(f"{url}/api/status?session={a}", headers={"Host": "attacker.example"})
+    with pytest.raises(urllib.error.HTTPError) as refused:  # a page whose name resolves to 127.0.0.1
+        urllib.request.urlopen(rebound)
+    assert refused.value.code == 403
     photo = open(os.path.join(EXAMPLE, sorted(os.listdir(EXAMPLE))[0]), "rb").read()
     assert call("PUT", f"/api/upload?session={a}&name=v.png", photo)["uploads"] == ["v.png"]
     assert call("GET", f"/api/status?session={b}")["uploads"] == []  # the other tab sees nothing of it

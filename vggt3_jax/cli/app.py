@@ -27,7 +27,7 @@ import threading
 import time
 
 from vggt3_jax.cli import viewer
-from vggt3_jax.cli.app_http import Handler, bind
+from vggt3_jax.cli.app_http import LOOPBACK, Handler, bind
 from vggt3_jax.cli.app_worker import worker_main
 from vggt3_jax.config.options import TTT_STEP_CHOICES
 from vggt3_jax.data.images import IMAGE_EXTS, VIDEO_EXTS, InputError, decode_image, video_frames
@@ -262,7 +262,7 @@ def sweep(folder: str) -> None:
 def start(output: str, host: str = "127.0.0.1", port: int = 8090, defaults: dict | None = None,
           max_upload_mb: float = 1024.0):
     """The app, serving in a thread: -> (its App, the HTTP server). app.close() + httpd.shutdown() end it."""
-    if host not in ("127.0.0.1", "localhost", "::1"):
+    if host not in LOOPBACK:
         print(f"warning: --host {host}: anyone who can reach this machine on the network can use the app "
               "(upload files, run the model, read every tab's results); use it on a trusted network only",
               file=sys.stderr, flush=True)

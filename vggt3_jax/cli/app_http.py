@@ -64,6 +64,8 @@ class Handler(BaseHTTPRequestHandler):
 
     def _guarded(self, fn) -> None:
         try:
+            if not host_allowed(self.app.host, self.headers.get("Host", "")):
+                return self._json({"error": "this server answers only to its own address (localhost)"}, 403)
             fn()
         except KeyError as e:
             self._json({"error": str(e.args[0])}, 404)
@@ -150,6 +152,18 @@ class Handler(BaseHTTPRequestHandler):
                 self.send_header(k, v)
             self.end_headers()
             shutil.copyfileobj(f, self.wfile)
+
+
+LOOPBACK = ("127.0.0.1", "localhost", "::1")
+
+
+def host_allowed(bound: str, header: str) -> bool:
+    """Bound to this machine only, a request must name this machine: a web page elsewhere whose name
+    resolves to 127.0.0.1 (DNS rebinding) then cannot drive the app from the user's browser."""
+    if bound not in LOOPBACK:
+        return True
+    name = header.rsplit(":", 1)[0] if not header.endswith("]") else header
+    return name.strip("[]").lower() in LOOPBACK
 
 
 def bind(host: str, port: int) -> ThreadingHTTPServer:
