@@ -121,6 +121,28 @@ def _identical(a: str, b: str) -> bool:
     return names == sorted(os.listdir(pb)) and filecmp.cmpfiles(pa, pb, names, shallow=False)[0] == names
 
 
+def plot(rows, path: str, exponent: float) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = [r["n"] for r in rows]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    axes[0].loglog(n, [r["seconds"] for r in rows], "o-", label=f"measured (exponent {exponent:.2f})")
+    axes[0].loglog(n, [rows[0]["seconds"] * k / n[0] for k in n], "--", color="grey", label="linear in N")
+    axes[0].set(xlabel="views N", ylabel="run time [s]", title="out-of-core run time vs N")
+    for key, label in (("host_growth_mib", "host peak growth"), ("device_mib", "device footprint"),
+                       ("staging_peak_mib", "staging disk peak"), ("outputs_mib", "outputs on disk")):
+        axes[1].loglog(n, [max(r[key], 1e-3) for r in rows], "o-", label=label)
+    axes[1].set(xlabel="views N", ylabel="MiB", title="memory and disk vs N")
+    for ax in axes:
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--views", type=int, nargs="+", default=[1000, 3000, 10000])
@@ -128,7 +150,7 @@ def main(argv=None):
     p.add_argument("--chunk", type=int, default=100, help="views per streamed step")
     p.add_argument("--kill-at", type=int, default=None, help="N of the kill + resume (default: the largest)")
     p.add_argument("--work", default="/tmp/vggt3_out_of_core", help="scratch folder (photos and outputs)")
-    p.add_argument("--out", help="write the figures as JSON here too")
+    p.add_argument("--out", help="write the figures as JSON here, and their plot beside it (.png)")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--n", type=int, help=argparse.SUPPRESS)
     p.add_argument("--images", help=argparse.SUPPRESS)
@@ -163,6 +185,7 @@ def main(argv=None):
     if args.out:
         with open(args.out, "w") as f:
             json.dump(result, f, indent=1)
+        plot(rows, os.path.splitext(args.out)[0] + ".png", slope)
 
 
 if __name__ == "__main__":
