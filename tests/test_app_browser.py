@@ -206,6 +206,7 @@ def test_upload_limit_and_separate_tabs(app):
         "clip.mp4: not a readable video; expected a video OpenCV can decode"
     assert call("PUT", f"/api/upload?session={a}&name=../../up.png", photo)["uploads"] == ["up.png", "v.png"]
     assert "expected a percentile" in call("POST", f"/api/run?session={a}", b'{"conf_percentile": 101}')["error"]
+    assert "expected a JSON object" in call("POST", f"/api/run?session={a}", b"[1]")["error"]
     assert call("POST", f"/api/run?session={a}", b'{"checkpoint": "/no/such/checkpoint"}')["state"] == "queued"
     done = _wait(lambda: (st := call("GET", f"/api/status?session={a}"))["state"] == "error" and st, 60, "the error")
     assert "/no/such/checkpoint" in done["error"] and "internal error" not in done["error"]

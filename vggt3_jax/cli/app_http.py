@@ -8,10 +8,12 @@ glb|colmap. Every failure is a JSON {"error": one line} that the page shows; the
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
 import tempfile
+import traceback
 import urllib.parse
 import zipfile
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -64,14 +66,21 @@ class Handler(BaseHTTPRequestHandler):
 
     def _guarded(self, fn) -> None:
         try:
-            if not host_allowed(self.app.host, self.headers.get("Host", "")):
-                return self._json({"error": "this server answers only to its own address (localhost)"}, 403)
-            fn()
-        except KeyError as e:
-            self._json({"error": str(e.args[0])}, 404)
-        except (InputError, ValueError) as e:
-            self._json({"error": str(e)}, 400)
-        except (BrokenPipeError, ConnectionResetError):
+            try:
+                if not host_allowed(self.app.host, self.headers.get("Host", "")):
+                    raise PermissionError("this server answers only to its own address (localhost)")
+                fn()
+            except (BrokenPipeError, ConnectionResetError):
+                raise
+            except Exception as e:  # every failure is a line in the page; the server goes on
+                self.close_connection = True  # a body left unread must not be taken for the next request
+                code = 403 if isinstance(e, PermissionError) else 404 if isinstance(e, KeyError) else \
+                    400 if isinstance(e, (InputError, ValueError)) else 500
+                text = str(e.args[0]) if isinstance(e, KeyError) else str(e)
+                if code == 500:  # a bug: its traceback on the server's console
+                    traceback.print_exc()
+                self._json({"error": text if code < 500 else f"internal error: {type(e).__name__}: {e}"}, code)
+        except (BrokenPipeError, ConnectionResetError):  # the browser went away
             pass
 
     def do_GET(self):
@@ -105,13 +114,17 @@ class Handler(BaseHTTPRequestHandler):
             n = int(self.headers.get("Content-Length") or 0)
             if n > 1 << 16:
                 raise InputError("the run's options are too long")
-            self.app.start(q["session"], s, json.loads(self.rfile.read(n) or b"{}"))
+            body = json.loads(self.rfile.read(n) or b"{}")
+            if not isinstance(body, dict):
+                raise InputError("the run's options: expected a JSON object")
+            self.app.start(q["session"], s, body)
             return self._json(s.status())
         if path == "/api/clear":
             if s.state in ("queued", "running"):
                 raise InputError("a run is in progress in this tab: wait for it to finish")
             for p in s.uploads.values():
-                os.unlink(p)
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(p)
             s.uploads.clear()
             return self._json(s.status())
         raise KeyError(f"{path}: no such call")
@@ -126,11 +139,7 @@ class Handler(BaseHTTPRequestHandler):
             raise InputError("an upload needs its length (Content-Length)")
         if s.state in ("queued", "running"):
             raise InputError("a run is in progress in this tab: wait for it to finish before adding files")
-        try:
-            self.app.upload(s, q.get("name", ""), int(length), self.rfile)
-        except InputError:
-            self.close_connection = True  # an unread body must not be taken for the next request
-            raise
+        self.app.upload(s, q.get("name", ""), int(length), self.rfile)
         self._json(s.status())
 
     def _download(self, s, what: str) -> None:
