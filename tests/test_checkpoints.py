@@ -123,7 +123,7 @@ def test_config_from_json_file_and_auto_detection(vggt_tiny_weights, vggt_tiny_m
 
 def test_orbax_round_trip_is_exact(vggt_tiny_model, tmp_path):
     path = vggt_tiny_model.save(str(tmp_path / "saved"))
-    assert sorted(os.listdir(path)) == ["params", saved.MARKER]
+    assert sorted(n for n in os.listdir(path) if not n.startswith(".")) == ["params", saved.MARKER]
     with open(os.path.join(path, saved.MARKER)) as f:
         assert json.load(f)["config"]["name"] == "tiny"
     loaded = vggt3_jax.load_model(path)
@@ -131,7 +131,7 @@ def test_orbax_round_trip_is_exact(vggt_tiny_model, tmp_path):
     a, b = vggt_tiny_model(ref["images"]), loaded(ref["images"])
     for k in ("pose_enc", "depth", "world_points_conf"):
         np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]))
-    with pytest.raises(FileExistsError, match="already exists"):
+    with pytest.raises((FileExistsError, ValueError), match="already exists|not empty"):  # io.folders says which
         vggt_tiny_model.save(path)
 
 
@@ -139,7 +139,7 @@ def test_failed_save_leaves_nothing_behind(vggt_tiny_model, tmp_path, monkeypatc
     def boom(*a, **k):
         raise OSError("disk full")
 
-    monkeypatch.setattr(saved.json, "dump", boom)
+    monkeypatch.setattr(saved, "write_json", boom)
     with pytest.raises(OSError, match="disk full"):
         vggt_tiny_model.save(str(tmp_path / "saved"))
     assert os.listdir(tmp_path) == []

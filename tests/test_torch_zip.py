@@ -175,3 +175,37 @@ def test_a_damaged_archive_is_refused_or_read_never_a_crash(tmp_path, monkeypatc
         assert "damaged.pt" in str(e), e
     else:
         assert w.shape == (2, 2) and w.dtype == np.float32
+
+
+_READ_W = """
+import sys
+from vggt3_jax.checkpoints.readers import read_state_dict
+w = read_state_dict(sys.argv[1]).get("w")
+peak = [int(ln.split()[1]) for ln in open("/proc/self/status") if ln.startswith("VmHWM")][0] / 1024
+print(w.shape, w.sum(), peak)
+"""
+
+
+@pytest.mark.slow
+def test_the_issues_768_mib_bomb_peaks_small_in_a_process_of_its_own(tmp_path, monkeypatch):
+    """The issue's case: a small .pt (< 1 MB here) whose deflated storage inflates to 768 MiB, one tensor
+    using 6 elements of it (the unbounded reader peaked at 1.83 GB); the peak is measured in a process of
+    its own."""
+    import subprocess
+
+    numel = 768 * 2**20 // 4
+    small = _craft(tmp_path / "records.pt", monkeypatch, numel=numel, nbytes=0)  # the records, 0-byte storage
+    path = str(tmp_path / "bomb.pt")
+    with zipfile.ZipFile(small) as src, zipfile.ZipFile(path, "w") as z:
+        for name in ("archive/data.pkl", "archive/byteorder"):
+            z.writestr(name, src.read(name))
+        info = zipfile.ZipInfo("archive/data/0")
+        info.compress_type = zipfile.ZIP_DEFLATED
+        with z.open(info, "w", force_zip64=True) as f:
+            for _ in range(768):  # a MiB at a time: never 768 MiB in this process
+                f.write(bytes(2**20))
+    assert (tmp_path / "bomb.pt").stat().st_size < 2**20
+    r = subprocess.run([sys.executable, "-c", _READ_W, path], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    shape, total, peak = r.stdout.rsplit(" ", 2)
+    assert shape == "(2, 3)" and float(total) == 0.0 and float(peak) < 200, r.stdout

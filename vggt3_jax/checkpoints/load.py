@@ -23,7 +23,7 @@ from vggt3_jax.checkpoints import names, saved
 from vggt3_jax.checkpoints.convert import CheckpointMismatchError, check, convert, mapping
 from vggt3_jax.checkpoints.readers import hub_config, read_state_dict
 from vggt3_jax.config import ModelConfig, preset, resolve_config
-from vggt3_jax.config.official import from_hub_config
+from vggt3_jax.config.official import from_file, from_hub_config
 from vggt3_jax.config.schema import ttt_config
 from vggt3_jax.model import Model, check_dtype, init_module, param_dtype
 from vggt3_jax.nn.vggt import VGGT
@@ -83,7 +83,7 @@ def _config_for(path: str, config: Any, state_dict) -> ModelConfig:
     hub = hub_config(path) if os.path.isdir(path) else None
     if hub is None:
         return detect_config(state_dict)
-    cfg, why = from_hub_config(hub)
+    cfg, why = from_file(os.path.join(path, "config.json"), from_hub_config, hub)
     shapes = dict(state_dict.shapes)
     if cfg is not None and matches(cfg, shapes):
         return cfg
@@ -125,7 +125,9 @@ def load_model(path: str, config: Any = None, dtype: str = "float32", *, strict:
         print(source.line, file=sys.stderr)
     path = source.path
     if os.path.isdir(path) and saved.is_saved_model(path):
-        cfg = resolve_config(config) if config is not None else ModelConfig.from_dict(saved.read_saved_config(path))
+        saved.check_files(path)  # before any work: a damaged file is named at once
+        cfg = resolve_config(config) if config is not None else from_file(
+            os.path.join(path, saved.MARKER), ModelConfig.from_dict, saved.read_saved_config(path))
         cfg = cfg.replace(dtype=dtype)
         graphdef, abstract_state = nnx.split(abstract_module(cfg))
         restored = saved.load_params(path, nnx.to_pure_dict(abstract_state))

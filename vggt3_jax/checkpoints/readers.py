@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import json
 import os
 import pickle
 
 import numpy as np
 
 from vggt3_jax.checkpoints.torch_zip import is_torch_zip, read_torch_zip
+from vggt3_jax.config.official import read_json_object
 
 WEIGHT_NAMES = ("model.safetensors", "model.pt", "pytorch_model.bin", "model.pth")
 TORCH_HINT = "pip install 'vggt3-jax[torch]' (or: pip install torch)"
@@ -102,12 +102,6 @@ def read_state_dict(path: str) -> StateDict:
 
 
 def hub_config(folder: str) -> dict | None:
-    """The folder's config.json (Hugging Face layout), if any."""
+    """The folder's config.json (Hugging Face layout), if any: a JSON object, else a ValueError naming it."""
     p = os.path.join(folder, "config.json")
-    if not os.path.isfile(p):
-        return None
-    with open(p) as f:
-        try:
-            return json.load(f)
-        except json.JSONDecodeError as e:
-            raise ValueError(f"{p} is not valid JSON: {e}") from None
+    return read_json_object(p) if os.path.isfile(p) else None

@@ -26,6 +26,9 @@ _STORAGE_DTYPES = {
 }
 
 
+MAX_PICKLE = 64 * 2**20  # VGGT-1B's state dict pickle (1,797 tensor records) is well under 1 MiB
+
+
 class _StorageType:
     def __init__(self, name: str):
         self.name = name
@@ -174,7 +177,7 @@ class TorchZip:
         """The first `use`d elements of a storage (bf16 widened to float32 exactly)."""
         if key not in self._cache:
             dtype, need = self.storage_dtype(key), self._used.get(key, 0) * self.itemsize(key)
-            raw = self._read(f"{self.prefix}data/{key}", need)
+            raw = self._read(f"{self.prefix}data/{key}", need)  # read whole (the usual case): CRC-checked
             if len(raw) != need:
                 raise ValueError(f"{self.path}: storage {key} is truncated: {len(raw)} of the {need} bytes its "
                                  "tensors reach")
@@ -187,8 +190,14 @@ class TorchZip:
 
     def load(self) -> dict:
         try:
+            size = self.zip.getinfo(self.prefix + "data.pkl").file_size
+            if size > MAX_PICKLE:  # the pickle is unpickled whole: it could inflate to anything
+                raise ValueError(f"its data.pkl is {size} bytes; a state dict's is far below {MAX_PICKLE}")
             with self.zip.open(self.prefix + "data.pkl") as fh:
-                return _Unpickler(fh, self).load()
+                obj = _Unpickler(fh, self).load()
+                if fh.read(1 << 16):  # past the end, where zipfile checks its CRC-32 (a flipped key name loads)
+                    raise ValueError("data after the pickle's end")
+                return obj
         except (pickle.UnpicklingError, EOFError, TypeError, AttributeError, IndexError, KeyError, ValueError,
                 OSError, zipfile.BadZipFile, zlib.error, RecursionError, MemoryError) as e:
             raise ValueError(f"{self.path}: not a readable PyTorch state dict ({e})") from None

@@ -3,11 +3,10 @@ constructor arguments) or a dict."""
 
 from __future__ import annotations
 
-import json
 import os
 from typing import Any
 
-from vggt3_jax.config.official import from_hub_config, from_official
+from vggt3_jax.config.official import from_file, from_hub_config, from_official, read_json_object
 from vggt3_jax.config.presets import preset
 from vggt3_jax.config.schema import ModelConfig
 
@@ -23,12 +22,7 @@ def resolve_config(config: Any) -> ModelConfig:
         if s.endswith(".json") or os.path.sep in s or os.path.isfile(s):
             if not os.path.isfile(s):
                 raise FileNotFoundError(f"config file {s!r} does not exist")
-            with open(s) as f:
-                try:
-                    d = json.load(f)
-                except json.JSONDecodeError as e:
-                    raise ValueError(f"config file {s!r} is not valid JSON: {e}") from None
-            return from_json_dict(d, source=s)
+            return from_file(s, lambda d: from_json_dict(d, source=s), read_json_object(s))
         return preset(s)
     raise TypeError(f"config must be a ModelConfig, a preset name or a JSON path, got {type(config).__name__}")
 

@@ -10,6 +10,8 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import re
+import struct
 import warnings
 
 import cv2
@@ -19,6 +21,13 @@ from PIL import Image
 IMAGE_EXTS = (".jpg", ".jpeg", ".png", ".webp", ".tif", ".tiff", ".bmp")
 VIDEO_EXTS = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v")
 MAX_SIDE = 16384  # larger images are refused (a 16k×16k photo is already 3 GB as float32 RGB)
+# Pillow's own decompression-bomb threshold (2 × its MAX_IMAGE_PIXELS default), made ours: a setting of
+# Image.MAX_IMAGE_PIXELS elsewhere in the process neither lifts it nor changes our message
+MAX_PIXELS = 178_956_970
+# the Pillow decoders a file may reach, by its extension (not every format Pillow knows: a .bmp that is
+# really a PSD or an ICNS is refused, not handed to a rarely used decoder)
+PIL_FORMATS = {".jpg": ("JPEG", "MPO"), ".jpeg": ("JPEG", "MPO"), ".png": ("PNG",), ".webp": ("WEBP",),
+               ".tif": ("TIFF",), ".tiff": ("TIFF",), ".bmp": ("BMP", "DIB")}
 TARGET = 518
 
 
@@ -45,7 +54,8 @@ def _what(head: bytes) -> str:
     if not head:
         return "an empty file"
     for magic, kind in ((b"\xff\xd8\xff", "a JPEG"), (b"\x89PNG", "a PNG"), (b"GIF8", "a GIF"), (b"%PDF", "a PDF"),
-                        (b"PK\x03\x04", "a zip archive"), (b"RIFF", "a RIFF (WebP/AVI) file")):
+                        (b"PK\x03\x04", "a zip archive"), (b"RIFF", "a RIFF (WebP/AVI)"), (b"II*\0", "a TIFF"),
+                        (b"MM\0*", "a TIFF"), (b"BM", "a BMP")):
         if head.startswith(magic):
             return kind + " file"
     if all(32 <= c < 127 or c in (9, 10, 13) for c in head[:64]):
@@ -109,21 +119,40 @@ def needs_reorienting(path: str) -> bool:
         return _orientation(im) in _ORIENT
 
 
+_DECODE_ERRORS = (OSError, SyntaxError, ValueError, EOFError, struct.error, IndexError, KeyError, TypeError,
+                  ZeroDivisionError)
+
+
+def _too_large(path: str, pixels: str) -> InputError:
+    return InputError(f"{path}: {pixels}; expected at most {MAX_SIDE} pixels per side and {MAX_PIXELS:,} in all "
+                      "(resize it first)")
+
+
 def _open(path: str) -> Image.Image:
-    """Pillow's lazy open, with our own size limit and one-line errors."""
+    """Pillow's lazy open: the header only, so the size is checked against our limits before any decoding
+    (a 1 MB PNG can inflate to gigabytes); one-line errors."""
+    formats = PIL_FORMATS.get(os.path.splitext(path)[1].lower())
     try:
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # MAX_SIDE is our limit
-            im = Image.open(path)
-    except Image.DecompressionBombError:
-        raise InputError(f"{path}: more than the {2 * Image.MAX_IMAGE_PIXELS} pixels Pillow decodes; expected a "
-                         "smaller image (resize it first)") from None
-    except (OSError, SyntaxError, ValueError):
-        raise InputError(f"{path}: not a readable image; expected one of {', '.join(IMAGE_EXTS)}") from None
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # MAX_PIXELS is our limit
+            im = Image.open(path, formats=formats)
+    except Image.DecompressionBombError as e:  # Pillow's own limit, where this process lowered it below ours
+        count = re.search(r"\((\d+) pixels\)", str(e))
+        n = int(count[1]) if count else 0
+        if n > MAX_PIXELS:
+            raise _too_large(path, f"{n:,} pixels") from None
+        raise InputError(f"{path}: {n:,} pixels, more than this process's Pillow decodes (PIL.Image.MAX_IMAGE_PIXELS "
+                         f"= {Image.MAX_IMAGE_PIXELS}); expected a smaller image (resize it first)") from None
+    except _DECODE_ERRORS:
+        with open(path, "rb") as f:
+            head = f.read(16)
+        kind = "/".join(formats[:1]) if formats else "supported"
+        raise InputError(f"{path}: not a readable {kind} image (it holds {_what(head)}); expected one of "
+                         f"{', '.join(IMAGE_EXTS)}") from None
     w, h = im.size
-    if max(h, w) > MAX_SIDE:
+    if max(h, w) > MAX_SIDE or w * h > MAX_PIXELS:
         im.close()
-        raise InputError(f"{path}: {w}×{h} pixels; expected at most {MAX_SIDE} pixels per side (resize it first)")
+        raise _too_large(path, f"{w}×{h} pixels")
     return im
 
 
@@ -151,10 +180,11 @@ def decode_image(path: str) -> np.ndarray:
     with _open(path) as im:
         try:
             im.load()
-        except (OSError, SyntaxError, ValueError):
-            raise InputError(f"{path}: not a readable image (decoding failed); expected a complete image") from None
-        orient = _orientation(im)
-        out = _rgb(im.transpose(_ORIENT[orient]) if orient in _ORIENT else im)
+            orient = _orientation(im)
+            out = _rgb(im.transpose(_ORIENT[orient]) if orient in _ORIENT else im)
+        except _DECODE_ERRORS as e:  # what Pillow's decoders raise on damaged data
+            raise InputError(f"{path}: not a readable image (decoding failed: {e}); expected a complete, "
+                             "undamaged image file") from None
     return np.ascontiguousarray(out)
 
 

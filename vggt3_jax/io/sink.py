@@ -84,9 +84,21 @@ def write_frames(folder: str, frames) -> None:
 
 
 def read_frames(folder: str) -> list:
-    with open(os.path.join(folder, "frames.json")) as f:
-        return [Frame(d["name"], d["source"], tuple(d["orig_hw"]), tuple(d["offset_xy"]), tuple(d["scale_xy"]))
-                for d in json.load(f)["frames"]]
+    """The frames of `write_frames`; a damaged frames.json is one ValueError naming it."""
+    path = os.path.join(folder, "frames.json")
+    try:
+        with open(path, encoding="utf-8") as f:
+            frames = json.load(f)["frames"]
+        out = [Frame(str(d["name"]), str(d["source"]), tuple(int(v) for v in d["orig_hw"]),
+                     tuple(float(v) for v in d["offset_xy"]), tuple(float(v) for v in d["scale_xy"])) for d in frames]
+    except (ValueError, KeyError, TypeError, IndexError) as e:  # bad JSON or UTF-8 are ValueErrors
+        why = f"no {e.args[0]!r}" if isinstance(e, KeyError) else str(e)
+        raise ValueError(f"{path}: not a frames file ({why}); expected the frames.json a reconstruction "
+                         "writes") from None
+    if any(len(f.orig_hw) != 2 or len(f.offset_xy) != 2 or len(f.scale_xy) != 2 for f in out):
+        raise ValueError(f"{path}: a frame without two sizes, offsets or scales; expected the frames.json a "
+                         "reconstruction writes")
+    return out
 
 
 def open_predictions(folder: str) -> dict:

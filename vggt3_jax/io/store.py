@@ -14,15 +14,13 @@ import os
 
 import numpy as np
 
+from vggt3_jax.data.npy import npy_header
+
 ROWS_PER_READ = 64  # views read at once when iterating
 
 
 def _header(path: str):
-    with open(path, "rb") as f:
-        version = np.lib.format.read_magic(f)
-        read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-        shape, fortran, dtype = read(f)
-        return tuple(shape), np.dtype(dtype), fortran, f.tell()
+    return npy_header(path)  # a truncated or damaged file: one ValueError naming it
 
 
 class DiskArray:
