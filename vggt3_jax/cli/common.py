@@ -17,7 +17,6 @@ from vggt3_jax.cli import console
 from vggt3_jax.config.options import INFER_TTT_STEPS, TTT_STEP_CHOICES
 
 
-
 class UsageError(ValueError):
     """A command-line argument that cannot work (reported in one line)."""
 
