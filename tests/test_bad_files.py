@@ -373,3 +373,17 @@ def test_read_frames_names_a_damaged_frames_json(tmp_path, text, why):
     (tmp_path / "frames.json").write_text(text)
     with pytest.raises(ValueError, match=rf"frames\.json: .*{why}"):
         read_frames(str(tmp_path))
+
+
+def test_view_on_a_truncated_predictions_npz_is_one_line(tmp_path, capsys):
+    pytest.importorskip("viser")
+    pred = _predictions(tmp_path)
+    rec = os.path.dirname(pred)
+    np.savez(os.path.join(rec, "predictions.npz"), **{k[:-4]: np.load(os.path.join(pred, k))
+                                                      for k in os.listdir(pred) if k.endswith(".npy")})
+    shutil.move(os.path.join(pred, "frames.json"), os.path.join(rec, "frames.json"))
+    shutil.rmtree(pred)
+    os.truncate(os.path.join(rec, "predictions.npz"), 500)
+    code = cli.main(["view", rec, "--port", "0"])  # refused before it serves
+    err = capsys.readouterr().err
+    assert code == 2 and "Traceback" not in err and f"{rec}/predictions.npz: not a readable .npz archive" in err, err

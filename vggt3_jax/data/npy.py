@@ -7,13 +7,16 @@ seen here once in a CI run of the training pipeline's workers). One lock per pro
 they are small and rare next to image decoding.
 
 A `.npy` that is cut short, or whose header is damaged, is one ValueError naming it (numpy's own errors
-name no file, and a short read of a truncated file is only found when the missing rows are reached).
+name no file, and a short read of a truncated file is only found when the missing rows are reached);
+so is a damaged `.npz`.
 """
 
 from __future__ import annotations
 
 import os
 import threading
+import zipfile
+import zlib
 
 import numpy as np
 
@@ -45,3 +48,14 @@ def load_npy(path: str) -> np.ndarray:
     npy_header(path)
     with _LOCK:
         return np.load(path)
+
+
+def load_npz(path: str) -> dict:
+    """Every array of a plain `.npz` (no pickles), read now; a cut or damaged archive (a member's CRC, a
+    header) is one ValueError naming it, not zipfile's or numpy's unnamed error at first use."""
+    try:
+        with _LOCK, np.load(path) as z:
+            return {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, zlib.error, ValueError, EOFError, OSError, KeyError) as e:
+        raise ValueError(f"{path}: not a readable .npz archive ({e}); expected the file a reconstruction "
+                         "writes") from None

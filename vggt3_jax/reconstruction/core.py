@@ -9,6 +9,7 @@ import os
 import numpy as np
 
 from vggt3_jax.data.images import Frame, InputError
+from vggt3_jax.data.npy import load_npz
 from vggt3_jax.data.preprocess import intrinsics_to_model, intrinsics_to_original
 from vggt3_jax.io import export, store
 from vggt3_jax.io.sink import open_predictions, read_frames, write_frames
@@ -48,8 +49,8 @@ class Reconstruction:
         scene_path, before = os.path.join(folder, "scene.npz"), os.path.join(folder, "cameras_before_ba.npz")
         kw = dict(scene=Scene.load(scene_path) if os.path.isfile(scene_path) else None)
         if os.path.isfile(before):
-            with np.load(before) as z:
-                kw["cameras_before_ba"] = (z["extrinsic"], z["intrinsic"])
+            z = load_npz(before)
+            kw["cameras_before_ba"] = (z["extrinsic"], z["intrinsic"])
         if os.path.isfile(os.path.join(folder, "pose_alignment.json")):
             with open(os.path.join(folder, "pose_alignment.json")) as f:
                 kw["alignment"] = PoseAlignment(**json.load(f))
@@ -57,8 +58,7 @@ class Reconstruction:
             return cls(open_predictions(pred), read_frames(pred), folder=os.path.abspath(pred),
                        model_input=_model_input(pred), **kw)
         if os.path.isfile(pred + ".npz") and os.path.isfile(os.path.join(folder, "frames.json")):
-            with np.load(pred + ".npz") as z:
-                return cls({k: z[k] for k in z.files}, read_frames(folder), model_input=_model_input(folder), **kw)
+            return cls(load_npz(pred + ".npz"), read_frames(folder), model_input=_model_input(folder), **kw)
         raise InputError(f"{folder}: no predictions/ (with frames.json) or predictions.npz and frames.json; "
                          "expected a folder written by `infer.py reconstruct` or `Reconstruction.save`")
 
