@@ -1,11 +1,19 @@
 """Pure functions against closed forms: RoPE, resampling, the DPT uv embedding, head activations."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from vggt3_jax.ops import attention
 from vggt3_jax.ops.activations import activate_head, activate_pose
-from vggt3_jax.ops.attention import attention_per_head, attention_reference, entropy_scale, sdpa
+from vggt3_jax.ops.attention import (
+    attention_chunked,
+    attention_per_head,
+    attention_reference,
+    entropy_scale,
+    sdpa,
+)
 from vggt3_jax.ops.posembed import uv_sincos_embed
 from vggt3_jax.ops.resize import resize_bicubic_antialias, resize_bilinear_align_corners
 from vggt3_jax.ops.rope import patch_positions, rope_2d
@@ -65,6 +73,19 @@ def test_sdpa_matches_reference_and_entropy_scale():
         np.testing.assert_array_equal(np.asarray(sdpa(q, k, v)), np.asarray(sdpa(q, k, v, impl=impl)))
 
 
+def test_many_keys_are_tiled(monkeypatch):
+    """From CHUNKED_MIN_KEYS keys on (the camera head across 10,000 views) "auto" tiles the logits; the
+    compiled program then holds no [n, m] buffer."""
+    monkeypatch.setattr(attention, "CHUNKED_MIN_KEYS", 256)
+    monkeypatch.setattr(attention, "CHUNK", 64)
+    q, k, v = (jnp.asarray(RNG.normal(size=(1, 1000, 2, 8)), jnp.float32) for _ in range(3))
+    want = np.asarray(attention_reference(q, k, v, scale=8**-0.5))
+    np.testing.assert_allclose(np.asarray(sdpa(q, k, v)), want, rtol=1e-5, atol=2e-6)
+    full = jax.jit(lambda *a: sdpa(*a, impl="per_head")).lower(q, k, v).compile().memory_analysis()
+    tiled = jax.jit(lambda *a: sdpa(*a)).lower(q, k, v).compile().memory_analysis()
+    assert tiled.temp_size_in_bytes < full.temp_size_in_bytes / 4, (tiled, full)
+
+
 def test_attention_implementations_agree_with_padded_keys(x64):
     """The per-head loop is the same function as the einsum reference (float64: to round-off) and as the
     library call (float32), with padded keys excluded exactly; bf16 operands stay near float32."""
@@ -79,8 +100,11 @@ def test_attention_implementations_agree_with_padded_keys(x64):
     # padded keys change nothing: the same rows with those keys removed
     np.testing.assert_allclose(got[1:2], np.asarray(
         attention_per_head(jnp.asarray(q[1:2]), *(jnp.asarray(t[1:2, :5]) for t in (k, v)), scale=0.3)), rtol=1e-12)
+    for block in (2, 4, 16):  # tiles smaller than, not dividing, and larger than the 9 tokens
+        tiled = attention_chunked(*map(jnp.asarray, (q, k, v)), scale=0.3, key_mask=jnp.asarray(mask), block=block)
+        np.testing.assert_allclose(np.asarray(tiled), want, rtol=1e-12, atol=1e-13, err_msg=str(block))
     f32 = [jnp.asarray(t, jnp.float32) for t in (q, k, v)]
-    for impl in ("library", "per_head"):
+    for impl in ("library", "per_head", "chunked"):
         out = np.asarray(sdpa(*f32, scale=0.3, key_mask=jnp.asarray(mask), impl=impl))
         np.testing.assert_allclose(out, want, rtol=1e-5, atol=2e-6, err_msg=impl)
         low = sdpa(*f32, scale=0.3, key_mask=jnp.asarray(mask), dtype=jnp.bfloat16, impl=impl)
