@@ -144,26 +144,25 @@ def verify(db_path, max_error_px: float):
 
 
 def verified(db_path) -> dict:
-    """{(i, j): (inlier matches, cam_j-from-cam_i rotation [3, 3] or None)} of the verified view pairs, i < j."""
-    view = {im_id: v for v, (im_id, _) in image_ids(db_path).items()}
+    """{(i, j): (xy_i [n, 2], xy_j [n, 2])}: the inlier matches (original pixels) of the verified view pairs, i < j."""
+    ids = image_ids(db_path)
+    view = {im_id: v for v, (im_id, _) in ids.items()}
     db = pycolmap.Database.open(db_path)
     try:
         pair_ids, geoms = db.read_two_view_geometries()
+        kps = {v: np.asarray(db.read_keypoints(im_id), np.float64)[:, :2] for v, (im_id, _) in ids.items()}
     finally:
         db.close()
-    out = {}
     usable = {pycolmap.TwoViewGeometryConfiguration.CALIBRATED, pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED,
               pycolmap.TwoViewGeometryConfiguration.PLANAR, pycolmap.TwoViewGeometryConfiguration.PANORAMIC,
               pycolmap.TwoViewGeometryConfiguration.PLANAR_OR_PANORAMIC}
+    out = {}
     for pid, g in zip(pair_ids, geoms):
         a, b = pycolmap.pair_id_to_image_pair(pid)
-        if g.config not in usable or len(g.inlier_matches) == 0:
+        m = np.asarray(g.inlier_matches, np.int64).reshape(-1, 2)
+        if g.config not in usable or not len(m):
             continue
-        rot = None
-        with contextlib.suppress(Exception):  # no relative pose where COLMAP could not decompose one
-            rot = np.asarray(g.cam2_from_cam1.rotation.matrix(), np.float64)
         i, j = view[a], view[b]
-        if i > j:
-            i, j, rot = j, i, (None if rot is None else rot.T)
-        out[(i, j)] = (len(g.inlier_matches), rot)
+        xy_i, xy_j = kps[i][m[:, 0]], kps[j][m[:, 1]]
+        out[(i, j) if i < j else (j, i)] = (xy_i, xy_j) if i < j else (xy_j, xy_i)
     return out

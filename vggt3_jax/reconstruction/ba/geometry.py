@@ -88,3 +88,24 @@ def overlapping_pairs(depth, K, ext, masks, max_pairs: int, min_overlap: float =
             if score[i, j] >= min_overlap and j != i:
                 pairs.add((min(i, int(j)), max(i, int(j))))
     return sorted(pairs)
+
+
+def epipolar_angle(K_i, K_j, ext_i, ext_j, xy_i, xy_j, side: float) -> np.ndarray:
+    """How far matches (original pixels) are from the epipolar geometry of two cameras: the Sampson
+    distance (px) as an angle (deg) at a focal length of `side` (the image's larger side), so that a
+    camera's own focal length cannot shrink it. Cameras at one centre: the rotation's transfer error."""
+    rot = ext_j[:, :3] @ ext_i[:, :3].T
+    t = ext_j[:, 3] - rot @ ext_i[:, 3]
+    h_i, h_j = np.c_[xy_i, np.ones(len(xy_i))], np.c_[xy_j, np.ones(len(xy_j))]
+    scale = max(np.linalg.norm(ext_i[:, 3]), np.linalg.norm(ext_j[:, 3]), 1e-12)
+    if np.linalg.norm(t) < 1e-9 * scale:  # a pure rotation: map i's pixels into j
+        p = h_i @ (K_j @ rot @ np.linalg.inv(K_i)).T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            err = np.linalg.norm(p[:, :2] / p[:, 2:] - xy_j, axis=-1)
+    else:
+        tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+        F = np.linalg.inv(K_j).T @ tx @ rot @ np.linalg.inv(K_i)
+        fx, ftx = h_i @ F.T, h_j @ F
+        num = np.sum(h_j * fx, -1) ** 2
+        err = np.sqrt(num / np.maximum(fx[:, 0] ** 2 + fx[:, 1] ** 2 + ftx[:, 0] ** 2 + ftx[:, 1] ** 2, 1e-300))
+    return np.degrees(np.arctan(np.nan_to_num(err, nan=np.inf) / side))

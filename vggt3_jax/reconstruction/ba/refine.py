@@ -5,13 +5,15 @@
    neighbours in input order) and verified (RANSAC, relative poses), in a temporary COLMAP database whose
    cameras start from the predicted (or known) intrinsics. With a track head (VGGT-1B), its tracks are
    the matches instead (`tracks`), verified the same way.
-2. The criterion: the share of verified view pairs whose relative rotation the prediction agrees with
-   within `agree_deg` (10°). At least `agree_min` (50 %): **BA** — COLMAP's point triangulator builds the
-   tracks from the predicted poses of the agreeing views, pycolmap's bundle adjustment (Cauchy loss)
-   refines poses, focal lengths (unless fixed) and points, observations reprojecting worse than
-   `max_reproj_px` go and it runs again; views still missing are then registered by COLMAP's incremental
-   mapper continuing from that model (**BA + mapper**). Below: **mapper** — COLMAP's incremental mapper
-   from scratch (its largest model), its cameras starting from the prediction's intrinsics.
+2. The criterion: the share of the verified pairs' inlier matches in pairs whose matches the predicted
+   cameras (intrinsics and poses together) explain — median epipolar (Sampson) error below `agree_deg`
+   (5°, as an angle at a focal length of the image's larger side). At least `agree_min` (50 %): **BA** —
+   COLMAP's point triangulator builds the tracks from the predicted poses of the agreeing views,
+   pycolmap's bundle adjustment (Cauchy loss) refines poses, focal lengths (unless fixed) and points,
+   observations reprojecting worse than `max_reproj_px` go, the tracks are triangulated again and it runs
+   again; views still missing are then registered by COLMAP's incremental mapper continuing from that
+   model (**BA + mapper**). Below: **mapper** — COLMAP's incremental mapper from scratch (its largest
+   model), its cameras starting from the prediction's intrinsics.
 3. The result is brought into the prediction's frame and scale by a robust Sim(3) from its camera centres
    to the predicted ones (LO-RANSAC), so depth maps (in the prediction's units) and every export stay
    consistent; with `fixed_poses`, into the frame of those poses, which are held fixed in bundle adjustment.
@@ -32,7 +34,7 @@ from vggt3_jax.data.preprocess import intrinsics_to_model, intrinsics_to_origina
 from vggt3_jax.ops.geometry import extri_intri_to_pose_encoding, unproject_depth_map_to_point_map
 from vggt3_jax.reconstruction.ba import database, solve
 from vggt3_jax.reconstruction.ba import tracks as track_head
-from vggt3_jax.reconstruction.ba.geometry import overlapping_pairs
+from vggt3_jax.reconstruction.ba.geometry import epipolar_angle, overlapping_pairs
 from vggt3_jax.reconstruction.ba.report import RefineReport
 
 __all__ = ["RefineReport", "refine", "with_cameras", "with_intrinsics"]
@@ -82,7 +84,7 @@ class Options:
 
 def refine(rec, *, intrinsics=None, fix_intrinsics: bool | None = None, shared_camera: bool = False,
            camera_model: str = "PINHOLE", fixed_poses: dict | None = None, progress: bool = False,
-           max_features: int = 8192, max_pairs: int = 20, exhaustive_up_to: int = 64, agree_deg: float = 10.0,
+           max_features: int = 8192, max_pairs: int = 20, exhaustive_up_to: int = 64, agree_deg: float = 5.0,
            agree_min: float = 0.5, max_reproj_px: float | None = None, min_inliers: int = 16,
            verify_px: float = 4.0, tracker=None, track_queries: int = 4, track_points: int = 512):
     """Refined cameras for `rec` -> (a new Reconstruction, RefineReport). See the module docstring.
@@ -176,17 +178,17 @@ def _correspond(rec, tmp, K_orig, opts: Options, report, tracker, track_queries,
     return db, ids, cameras
 
 
-def _agreement(geoms: dict, ext, agree_deg: float):
-    """(share of the verified pairs' inlier matches whose pair's relative rotation the prediction agrees
-    with, the views agreeing on at least half of theirs, pairs compared)."""
+def _agreement(geoms: dict, K_orig, ext, frames, agree_deg: float):
+    """(the share of the verified pairs' inlier matches in pairs that the predicted cameras explain — median
+    epipolar error below agree_deg, `geometry.epipolar_angle` — the views agreeing on at least half of
+    theirs, pairs compared). Intrinsics and poses are judged together: relative rotations alone, from
+    the matches with wrong intrinsics, can agree with a wrong prediction."""
     votes: dict = {}
-    agree = []  # (agrees, inliers): a pair's vote weighs its inlier count (few-inlier pairs' poses are weak)
-    for (i, j), (n, rot) in geoms.items():
-        if rot is None:
-            continue
-        pred = ext[j][:, :3] @ ext[i][:, :3].T
-        cos = (np.trace(pred.T @ rot) - 1) / 2
-        agree.append((np.degrees(np.arccos(np.clip(cos, -1, 1))) < agree_deg, n))
+    agree = []  # (agrees, inliers): a pair's vote weighs its inlier count
+    for (i, j), (xy_i, xy_j) in geoms.items():
+        side = float(max(*frames[i].orig_hw, *frames[j].orig_hw))
+        err = epipolar_angle(K_orig[i], K_orig[j], ext[i], ext[j], xy_i, xy_j, side)
+        agree.append((bool(np.median(err) < agree_deg), len(xy_i)))
         for v in (i, j):
             votes.setdefault(v, []).append(agree[-1])
     share = lambda b: sum(n for ok, n in b if ok) / max(sum(n for _, n in b), 1)  # noqa: E731
@@ -198,7 +200,7 @@ def _run(rec, tmp, K_orig, ext, fixed, opts: Options, report, tracker, track_que
     db, ids, cameras = _correspond(rec, tmp, K_orig, opts, report, tracker, track_queries, track_points)
     geoms = database.verified(db)
     report.pairs_verified = len(geoms)
-    share, agreeing, compared = _agreement(geoms, ext, opts.agree_deg)
+    share, agreeing, compared = _agreement(geoms, K_orig, ext, rec.frames, opts.agree_deg)
     report.criterion = {"agreeing_pairs": share, "pairs_compared": compared, "agree_deg": opts.agree_deg,
                         "agree_min": opts.agree_min}
     if not geoms:

@@ -41,7 +41,7 @@ class RefineReport:
         if not c.get("pairs_compared"):
             return "no verified view pair to compare the prediction with"
         share = f"{100 * c['agreeing_pairs']:.0f} % of the inliers of {c['pairs_compared']} verified view pairs"
-        return (f"{share} agree with the predicted relative rotation within {c['agree_deg']:g}° "
+        return (f"{share} fit the predicted cameras' epipolar geometry within {c['agree_deg']:g}° "
                 f"(BA from the prediction needs {100 * c['agree_min']:.0f} %)")
 
     def lines(self) -> list[str]:
