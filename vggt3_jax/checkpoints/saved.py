@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import zlib
 
 import jax
@@ -105,11 +106,31 @@ def load_params(path: str, abstract_params):
         with ocp.StandardCheckpointer() as ckptr:
             return ckptr.restore(os.path.join(os.path.abspath(path), "params"), target)
     except Exception as e:  # orbax and tensorstore raise many types (ValueError, plain Exception, ...)
+        _drop_orbax_leftovers()
         while e.__cause__ is not None:  # the innermost error says what is wrong (tensorstore's own words)
             e = e.__cause__
         first = next((ln.strip() for ln in str(e).splitlines() if ln.strip()), type(e).__name__)
         raise ValueError(f"{path}: the saved parameters cannot be read ({first[:300]}); save the model "
                          "again") from None
+
+
+def _drop_orbax_leftovers() -> None:
+    """After a failed restore, orbax's event loop is closed while tensorstore reads are still in flight:
+    their callbacks and unawaited coroutines end as 'unraisable' errors that Python prints at random
+    later (up to ~90 traceback lines after our one line). From then on those two kinds are dropped;
+    every other unraisable error goes to the previous hook."""
+    previous = sys.unraisablehook
+    if getattr(previous, "_drops_orbax_leftovers", False):
+        return
+
+    def hook(u):
+        closed_loop = isinstance(u.exc_value, RuntimeError) and str(u.exc_value) == "Event loop is closed"
+        orbax_coroutine = "orbax" in getattr(getattr(u.object, "cr_code", None), "co_filename", "")
+        if not (closed_loop or orbax_coroutine):
+            previous(u)
+
+    hook._drops_orbax_leftovers = True
+    sys.unraisablehook = hook
 
 
 def to_numpy_tree(tree):
