@@ -387,3 +387,23 @@ def test_view_on_a_truncated_predictions_npz_is_one_line(tmp_path, capsys):
     code = cli.main(["view", rec, "--port", "0"])  # refused before it serves
     err = capsys.readouterr().err
     assert code == 2 and "Traceback" not in err and f"{rec}/predictions.npz: not a readable .npz archive" in err, err
+
+
+def test_a_damaged_legacy_pt_is_named_when_torch_reads_it(tmp_path, capsys, monkeypatch):
+    """With torch installed, torch.load's own errors on a cut legacy file (RuntimeError, EOFError, ...)
+    are one line too (torch stands in here: it is not a dependency of the test environment)."""
+    import types
+
+    from util import fixture_path
+
+    torch = types.ModuleType("torch")
+
+    def load(path, **kw):
+        raise RuntimeError("unexpected EOF, expected 3190 more bytes. The file might be corrupted.")
+
+    torch.load = load
+    monkeypatch.setitem(sys.modules, "torch", torch)
+    raw = open(fixture_path("torch_legacy.pt"), "rb").read()
+    (tmp_path / "cut.pt").write_bytes(raw[: len(raw) // 2])
+    line = _convert(capsys, tmp_path, tmp_path / "cut.pt")
+    assert "cut.pt: not a readable legacy PyTorch checkpoint (RuntimeError: unexpected EOF" in line, line

@@ -41,7 +41,14 @@ def _read_safetensors(path: str) -> StateDict:
     except Exception as e:  # safetensors raises its own error types for bad headers
         raise ValueError(f"{path}: not a readable safetensors file ({e})") from None
     shapes = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
-    return StateDict(path, shapes, f.get_tensor)
+
+    def tensor(key: str) -> np.ndarray:
+        try:
+            return f.get_tensor(key)
+        except Exception as e:  # e.g. a dtype numpy has no type for (F8_E4M3): safetensors' own errors
+            raise ValueError(f"{path}: tensor {key!r} cannot be read ({e})") from None
+
+    return StateDict(path, shapes, tensor)
 
 
 def _read_torch(path: str) -> StateDict:
@@ -57,8 +64,14 @@ def _read_torch(path: str) -> StateDict:
     except ImportError:
         raise ImportError(f"{path} is a legacy (non-zip) PyTorch checkpoint; reading it needs torch: "
                           f"{TORCH_HINT}") from None
-    sd = torch.load(path, map_location="cpu", weights_only=True)
+    try:
+        sd = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # a cut or damaged pickle: torch raises RuntimeError, EOFError, UnpicklingError, ...
+        raise ValueError(f"{path}: not a readable legacy PyTorch checkpoint ({type(e).__name__}: "
+                         f"{str(e).splitlines()[0] if str(e) else ''})") from None
     sd = sd.get("state_dict", sd) if isinstance(sd, dict) else sd
+    if not isinstance(sd, dict) or not all(isinstance(k, str) and hasattr(v, "shape") for k, v in sd.items()):
+        raise ValueError(f"{path}: expected a dict of tensors (a state dict)")
     return StateDict(path, {k: tuple(v.shape) for k, v in sd.items()}, lambda k: sd[k].float().numpy()
                      if sd[k].dtype == torch.bfloat16 else sd[k].numpy())
 
