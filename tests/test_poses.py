@@ -312,5 +312,7 @@ def test_real_rgbd_clip_comes_out_in_metres():
              "depth_conf": (depth > 0).astype(np.float32)}
     rec = with_cameras(Reconstruction(preds, frames), ext, np.tile(K, (n, 1, 1)))
     out = rec.in_frame({s[0]: g for s, g in zip(sel, gt)})
-    assert out.alignment.outliers == [sel[2][0]] and abs(out.alignment.scale - TRUE.scale) < 1e-6
-    assert rel_err(out.depth, depth) < 1e-6 and rel_err(out.extrinsic, gt) < 1e-6
+    # the file's rotations are orthonormal to ~3e-6 only, and the centres on a line leave the Sim(3)'s
+    # rotation to the orientations: the scale comes out to ~1e-5
+    assert out.alignment.outliers == [sel[2][0]] and abs(out.alignment.scale / TRUE.scale - 1) < 1e-4
+    assert rel_err(out.depth, depth) < 1e-4 and rel_err(out.extrinsic, gt) < 1e-6
