@@ -88,7 +88,7 @@ def test_random_start_registers_by_the_mapper(scene):
     idx = [int(n[1:-4]) for n in rep.refined]
     err = _view_rot_errors(out.extrinsic[idx], scene.extrinsic[idx])
     assert len(idx) >= 0.95 * 24 and err.max() < 1.0, (len(idx), err)
-    assert "COLMAP's incremental mapper" in rep.lines()[0] and "agree with the predicted" in rep.lines()[0]
+    assert "COLMAP's incremental mapper" in rep.lines()[0] and "fit the predicted cameras (" in rep.lines()[0]
     assert rep.reproj_after_px < 0.5 and not rep.reproj_before_px < 5  # the random cameras explain nothing
     for n in rep.dropped:  # unregistered views keep their (random) predicted cameras
         np.testing.assert_array_equal(out.extrinsic[int(n[1:-4])], start[int(n[1:-4])].astype(np.float32))
@@ -236,6 +236,22 @@ def test_align_undoes_a_similarity():
     assert abs(solve.align(model, dict(enumerate(ext))) - 1 / 3) < 1e-9
     for i, e in enumerate(ext):
         np.testing.assert_allclose(model.images[i + 1].cam_from_world().matrix(), e, atol=1e-9)
+
+
+def test_epipolar_criterion_judges_intrinsics_and_poses_together():
+    """The BA-or-mapper criterion: matches of two true cameras fit them (0°); a second pose turned by 20°,
+    or one pose for both views (a model that predicts no motion), do not."""
+    sc = make_scene(1, 6, (200, 200))
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-0.5, 0.5, (50, 3))
+    xy = [matching.project(k, e, pts)[0] for k, e in zip(sc.K, sc.extrinsic)]
+    angle = lambda K, e0, e1: np.median(matching.epipolar_angle(K[0], K[1], e0, e1, xy[0], xy[1], 200.0))  # noqa: E731
+    assert angle(sc.K, sc.extrinsic[0], sc.extrinsic[1]) < 1e-6
+    turned = sc.extrinsic[1].copy()
+    turned[:, :3] = Rotation.from_rotvec([0.35, 0, 0]).as_matrix() @ turned[:, :3]
+    assert angle(sc.K, sc.extrinsic[0], turned) > 1  # 1.5°: the rotation test catches what this misses
+    assert angle(sc.K, sc.extrinsic[0], sc.extrinsic[0]) > 5
+    assert angle(sc.K, sc.extrinsic[0], _perturb(sc.extrinsic, 3.0)[1]) < 1  # what BA repairs
 
 
 def test_pairs_from_the_predicted_overlap(scene):

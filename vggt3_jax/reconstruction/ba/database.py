@@ -144,7 +144,8 @@ def verify(db_path, max_error_px: float):
 
 
 def verified(db_path) -> dict:
-    """{(i, j): (xy_i [n, 2], xy_j [n, 2])}: the inlier matches (original pixels) of the verified view pairs, i < j."""
+    """{(i, j): (xy_i [n, 2], xy_j [n, 2], cam_j-from-cam_i rotation [3, 3] or None)}: the inlier matches
+    (original pixels) and relative rotation of the verified view pairs, i < j."""
     ids = image_ids(db_path)
     view = {im_id: v for v, (im_id, _) in ids.items()}
     db = pycolmap.Database.open(db_path)
@@ -162,7 +163,11 @@ def verified(db_path) -> dict:
         m = np.asarray(g.inlier_matches, np.int64).reshape(-1, 2)
         if g.config not in usable or not len(m):
             continue
+        rot = None
+        with contextlib.suppress(Exception):  # none where COLMAP could not decompose a relative pose
+            rot = np.asarray(g.cam2_from_cam1.rotation.matrix(), np.float64)
         i, j = view[a], view[b]
         xy_i, xy_j = kps[i][m[:, 0]], kps[j][m[:, 1]]
-        out[(i, j) if i < j else (j, i)] = (xy_i, xy_j) if i < j else (xy_j, xy_i)
+        out[(i, j) if i < j else (j, i)] = (xy_i, xy_j, rot) if i < j else (xy_j, xy_i, None if rot is None
+                                                                             else rot.T)
     return out

@@ -5,10 +5,11 @@
    neighbours in input order) and verified (RANSAC, relative poses), in a temporary COLMAP database whose
    cameras start from the predicted (or known) intrinsics. With a track head (VGGT-1B), its tracks are
    the matches instead (`tracks`), verified the same way.
-2. The criterion: the share of the verified pairs' inlier matches in pairs whose matches the predicted
-   cameras (intrinsics and poses together) explain — median epipolar (Sampson) error below `agree_deg`
-   (5°, as an angle at a focal length of the image's larger side). At least `agree_min` (50 %): **BA** —
-   COLMAP's point triangulator builds the tracks from the predicted poses of the agreeing views,
+2. The criterion: the share of the verified pairs' inlier matches in pairs that the predicted cameras
+   explain — COLMAP's relative rotation of the pair within `agree_rot_deg` (10°) of the predicted one,
+   and the median epipolar (Sampson) error of its matches under the predicted intrinsics and poses below
+   `agree_deg` (2°, as an angle at a focal length of the image's larger side). At least `agree_min`
+   (50 %): **BA** — COLMAP's point triangulator builds the tracks from the predicted poses of the agreeing views,
    pycolmap's bundle adjustment (Cauchy loss) refines poses, focal lengths (unless fixed) and points,
    observations reprojecting worse than `max_reproj_px` go, the tracks are triangulated again and it runs
    again; views still missing are then registered by COLMAP's incremental mapper continuing from that
@@ -75,6 +76,7 @@ class Options:
     max_pairs: int
     exhaustive_up_to: int
     agree_deg: float
+    agree_rot_deg: float
     agree_min: float
     max_reproj_px: float
     min_inliers: int
@@ -84,9 +86,10 @@ class Options:
 
 def refine(rec, *, intrinsics=None, fix_intrinsics: bool | None = None, shared_camera: bool = False,
            camera_model: str = "PINHOLE", fixed_poses: dict | None = None, progress: bool = False,
-           max_features: int = 8192, max_pairs: int = 20, exhaustive_up_to: int = 64, agree_deg: float = 5.0,
-           agree_min: float = 0.5, max_reproj_px: float | None = None, min_inliers: int = 16,
-           verify_px: float = 4.0, tracker=None, track_queries: int = 4, track_points: int = 512):
+           max_features: int = 8192, max_pairs: int = 20, exhaustive_up_to: int = 64, agree_deg: float = 2.0,
+           agree_rot_deg: float = 10.0, agree_min: float = 0.5, max_reproj_px: float | None = None,
+           min_inliers: int = 16, verify_px: float = 4.0, tracker=None, track_queries: int = 4,
+           track_points: int = 512):
     """Refined cameras for `rec` -> (a new Reconstruction, RefineReport). See the module docstring.
 
     intrinsics: known K at the original image size ([3, 3] or [S, 3, 3]); they replace the predicted
@@ -99,7 +102,7 @@ def refine(rec, *, intrinsics=None, fix_intrinsics: bool | None = None, shared_c
     fixed_poses: {view index: [3, 4] camera-from-world in `rec`'s frame} held fixed in bundle
     adjustment (returned exactly); the result is then in the frame of those poses.
     progress: bars over feature extraction and the view pairs matched (or the query views tracked).
-    agree_deg, agree_min: the criterion choosing BA or the mapper (module docstring).
+    agree_deg, agree_rot_deg, agree_min: the criterion choosing BA or the mapper (module docstring).
     max_reproj_px: observations reprojecting worse go (original pixels; default 4 px at 1024 px, at least 2).
     tracker: correspondences from a track head (`tracks.model_tracker`) instead of SIFT: `track_points`
     corners in each of `track_queries` query views, followed through every view.
@@ -110,7 +113,7 @@ def refine(rec, *, intrinsics=None, fix_intrinsics: bool | None = None, shared_c
         rec = with_intrinsics(rec, intrinsics)
     side = max(max(f.orig_hw) for f in rec.frames)
     opts = Options((known if fix_intrinsics is None else bool(fix_intrinsics)), bool(shared_camera), camera_model,
-                   max_features, max_pairs, exhaustive_up_to, agree_deg, agree_min,
+                   max_features, max_pairs, exhaustive_up_to, agree_deg, agree_rot_deg, agree_min,
                    max_reproj_px or max(2.0, 4.0 * side / 1024), min_inliers, verify_px, progress)
     K_orig = (np.broadcast_to(np.asarray(intrinsics, np.float64), (len(rec.frames), 3, 3)).copy() if known else
               np.stack([intrinsics_to_original(k, f) for k, f in zip(rec.intrinsic.astype(np.float64), rec.frames)]))
@@ -178,17 +181,23 @@ def _correspond(rec, tmp, K_orig, opts: Options, report, tracker, track_queries,
     return db, ids, cameras
 
 
-def _agreement(geoms: dict, K_orig, ext, frames, agree_deg: float):
-    """(the share of the verified pairs' inlier matches in pairs that the predicted cameras explain — median
-    epipolar error below agree_deg, `geometry.epipolar_angle` — the views agreeing on at least half of
-    theirs, pairs compared). Intrinsics and poses are judged together: relative rotations alone, from
-    the matches with wrong intrinsics, can agree with a wrong prediction."""
+def _agreement(geoms: dict, K_orig, ext, frames, opts: Options):
+    """(the share of the verified pairs' inlier matches in pairs that the predicted cameras explain, the
+    views agreeing on at least half of theirs, pairs compared). A pair agrees when its relative rotation
+    (COLMAP's, from the matches and the start intrinsics) is within `agree_rot_deg` of the predicted one
+    AND the median epipolar error of its matches under the predicted cameras is below `agree_deg`
+    (`geometry.epipolar_angle`): either alone can agree with a wrong prediction (wrong intrinsics make
+    the rotations agree; the epipolar test is blind to some turns)."""
     votes: dict = {}
     agree = []  # (agrees, inliers): a pair's vote weighs its inlier count
-    for (i, j), (xy_i, xy_j) in geoms.items():
+    for (i, j), (xy_i, xy_j, rot) in geoms.items():
         side = float(max(*frames[i].orig_hw, *frames[j].orig_hw))
-        err = epipolar_angle(K_orig[i], K_orig[j], ext[i], ext[j], xy_i, xy_j, side)
-        agree.append((bool(np.median(err) < agree_deg), len(xy_i)))
+        err = np.median(epipolar_angle(K_orig[i], K_orig[j], ext[i], ext[j], xy_i, xy_j, side))
+        ok = bool(err < opts.agree_deg)
+        if rot is not None:
+            cos = (np.trace((ext[j][:, :3] @ ext[i][:, :3].T).T @ rot) - 1) / 2
+            ok &= bool(np.degrees(np.arccos(np.clip(cos, -1, 1))) < opts.agree_rot_deg)
+        agree.append((ok, len(xy_i)))
         for v in (i, j):
             votes.setdefault(v, []).append(agree[-1])
     share = lambda b: sum(n for ok, n in b if ok) / max(sum(n for _, n in b), 1)  # noqa: E731
@@ -200,9 +209,9 @@ def _run(rec, tmp, K_orig, ext, fixed, opts: Options, report, tracker, track_que
     db, ids, cameras = _correspond(rec, tmp, K_orig, opts, report, tracker, track_queries, track_points)
     geoms = database.verified(db)
     report.pairs_verified = len(geoms)
-    share, agreeing, compared = _agreement(geoms, K_orig, ext, rec.frames, opts.agree_deg)
+    share, agreeing, compared = _agreement(geoms, K_orig, ext, rec.frames, opts)
     report.criterion = {"agreeing_pairs": share, "pairs_compared": compared, "agree_deg": opts.agree_deg,
-                        "agree_min": opts.agree_min}
+                        "agree_rot_deg": opts.agree_rot_deg, "agree_min": opts.agree_min}
     if not geoms:
         return None
     num = len(rec.frames)

@@ -41,8 +41,8 @@ class RefineReport:
         if not c.get("pairs_compared"):
             return "no verified view pair to compare the prediction with"
         share = f"{100 * c['agreeing_pairs']:.0f} % of the inliers of {c['pairs_compared']} verified view pairs"
-        return (f"{share} fit the predicted cameras' epipolar geometry within {c['agree_deg']:g}° "
-                f"(BA from the prediction needs {100 * c['agree_min']:.0f} %)")
+        return (f"{share} fit the predicted cameras (relative rotation within {c['agree_rot_deg']:g}°, epipolar "
+                f"error within {c['agree_deg']:g}°; BA from the prediction needs {100 * c['agree_min']:.0f} %)")
 
     def lines(self) -> list[str]:
         total = len(self.refined) + len(self.dropped)
