@@ -23,12 +23,13 @@ def derived_dir(rec) -> str | None:
     return None if rec.folder is None else os.path.join(rec.folder, DERIVED)
 
 
-BLOCK_BYTES = 2**28  # new arrays made at most this many bytes of views at a time (at least one view)
+BLOCK_BYTES = 2**26  # new arrays made at most this many bytes of views at a time (at least one view)
 
 
 def map_views(rec, fn, out_specs: dict, reads: tuple) -> dict:
     """{key: array} of the new arrays: fn(start, {key: block of `reads`}) -> {key: block} per block of
-    views (at most store.ROWS_PER_READ, and about BLOCK_BYTES of new arrays); out_specs {key: (per-view
+    views (at most store.ROWS_PER_READ, and about BLOCK_BYTES of new arrays: 64 MiB, which keeps an on-disk
+    transform's peak memory flat in the number of views, benchmarks/frame_memory.py); out_specs {key: (per-view
     shape, dtype)}."""
     s = len(rec.frames)
     folder = derived_dir(rec)
