@@ -28,6 +28,7 @@ import shutil
 import numpy as np
 
 from vggt3_jax.data.images import Frame
+from vggt3_jax.data.npy import load_npy
 from vggt3_jax.io.atomic import write_json
 from vggt3_jax.io.store import DiskArray
 
@@ -108,5 +109,5 @@ def open_predictions(folder: str) -> dict:
         key, ext = os.path.splitext(name)
         if ext == ".npy":
             path = os.path.join(folder, name)
-            out[key] = np.load(path) if key in SMALL_KEYS else DiskArray(path)
+            out[key] = load_npy(path) if key in SMALL_KEYS else DiskArray(path)  # damaged: one line naming it
     return out
