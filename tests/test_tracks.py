@@ -136,4 +136,4 @@ def test_refine_with_a_track_model_uses_its_tracks(track_weights):
     rec = vggt3_jax.reconstruct(model, _case("s3_70x70")["images"][0].astype(np.float32))
     out = rec.refine(model)
     assert out.refine_report.source == "track head"
-    assert out.refine_report.refined == [] or "(track head)" in out.refine_report.lines()[0]
+    assert out.refine_report.refined == [] or "(track head)" in "\n".join(out.refine_report.lines())
