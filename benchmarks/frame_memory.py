@@ -30,7 +30,6 @@ def write(folder: str, views: int, orig_hw) -> None:
     import numpy as np
 
     import vggt3_jax  # noqa: F401  (the package first, as users import it)
-
     from vggt3_jax.data.images import Frame
     from vggt3_jax.data.preprocess import preprocess_u8
     from vggt3_jax.io.sink import write_frames

@@ -39,6 +39,14 @@ def _targets(module: str, is_package: bool, node, known) -> list[str]:
     return found
 
 
+def _packages(target: str, module: str, known) -> list[str]:
+    """The packages importing `target` initialises first (their __init__ runs), less the importer's own
+    (already initialising): `import a.b.c` from x runs a/__init__ and a/b/__init__, which may import back."""
+    own = {".".join(module.split(".")[:i]) for i in range(1, module.count(".") + 2)}
+    parts = target.split(".")
+    return [p for p in (".".join(parts[:i]) for i in range(1, len(parts))) if p in known and p not in own]
+
+
 def import_graph():
     """-> ({module: {imported modules}}, [(module, imported, line) of function-local imports])."""
     known = modules()
@@ -51,7 +59,7 @@ def import_graph():
         for node in ast.walk(tree):
             if isinstance(node, (ast.Import, ast.ImportFrom)):
                 for target in _targets(module, path.endswith("__init__.py"), node, known):
-                    graph[module].add(target)
+                    graph[module] |= {target, *_packages(target, module, known)}
                     if id(node) in in_function:
                         local.append((module, target, node.lineno))
     return graph, local

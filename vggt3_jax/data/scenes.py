@@ -27,8 +27,8 @@ import numpy as np
 from PIL import Image
 
 from vggt3_jax.data.images import InputError, read_image
-from vggt3_jax.data.npy import load_npy
 from vggt3_jax.io.atomic import staged_dir, write_json
+from vggt3_jax.io.npy import load_npy
 
 FORMAT, VERSION = "vggt3-scene", 1
 

@@ -28,8 +28,8 @@ import shutil
 import numpy as np
 
 from vggt3_jax.data.images import Frame
-from vggt3_jax.data.npy import load_npy
 from vggt3_jax.io.atomic import write_json
+from vggt3_jax.io.npy import load_npy
 from vggt3_jax.io.store import DiskArray
 
 SMALL_KEYS = ("pose_enc", "extrinsic", "intrinsic")  # a few floats per view: read into memory

@@ -14,7 +14,7 @@ import os
 
 import numpy as np
 
-from vggt3_jax.data.npy import npy_header
+from vggt3_jax.io.npy import npy_header
 
 ROWS_PER_READ = 64  # views read at once when iterating
 

@@ -9,9 +9,9 @@ import os
 import numpy as np
 
 from vggt3_jax.data.images import Frame, InputError
-from vggt3_jax.data.npy import load_npz
 from vggt3_jax.data.preprocess import intrinsics_to_model, intrinsics_to_original
 from vggt3_jax.io import export, store
+from vggt3_jax.io.npy import load_npz
 from vggt3_jax.io.sink import open_predictions, read_frames, write_frames
 from vggt3_jax.reconstruction import blocks, resample
 from vggt3_jax.reconstruction.ba.refine import refine

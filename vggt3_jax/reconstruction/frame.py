@@ -2,13 +2,13 @@
 
 A robust Sim(3) (x' = s·R·x + t) maps the predicted camera centres of the views with given poses onto the
 given centres: pycolmap's LO-RANSAC (inliers: centres within INLIER_FRACTION of the given cameras' RMS
-spread about their mean), refitted by least squares (Umeyama) on the inliers. Where the centres cannot
-fix a rotation (two views, or centres on a line, e.g. a video walking straight), R is the robust mean of
-the per-view rotations that take each predicted camera's orientation to the given one, and s, t are
-those of the pair of views most others agree with (same inlier rule), refitted on its inliers. Every camera is mapped by the Sim(3), the views with given
-poses then take them exactly, depth is multiplied by s, the point head's points are mapped by the
-Sim(3) and the points from depth are unprojected again: all exports follow. On-disk reconstructions are
-transformed a block of views at a time (`blocks.with_cameras`).
+spread about their mean), refitted by least squares (Umeyama) on the inliers. Where the centres cannot fix
+a rotation (two views, or centres on a line, e.g. a video walking straight), R is the robust mean of the
+per-view rotations that take each predicted camera's orientation to the given one, and s, t are those of
+the pair of views most others agree with (same inlier rule), refitted on its inliers. Every camera is
+mapped by the Sim(3), the views with given poses then take them exactly, depth is multiplied by s, the
+point head's points are mapped by the Sim(3) and the points from depth are unprojected again: all exports
+follow. On-disk reconstructions are transformed a block of views at a time (`blocks.with_cameras`).
 """
 
 from __future__ import annotations

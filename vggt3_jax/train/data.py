@@ -22,10 +22,10 @@ import os
 import numpy as np
 
 from vggt3_jax.data.images import InputError
-from vggt3_jax.data.npy import load_npy
 from vggt3_jax.data.scenes import SceneData, SceneIndex, open_scene
 from vggt3_jax.eval.protocols import unproject
 from vggt3_jax.io.atomic import atomic_file
+from vggt3_jax.io.npy import load_npy
 from vggt3_jax.train.augment import check_shape_args, crop_box, crop_resize, sample_shape
 from vggt3_jax.train.losses import MIN_ANCHOR_PIXELS
 
