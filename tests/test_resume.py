@@ -2,6 +2,7 @@
 where it stopped and writes what an uninterrupted run writes, bit for bit."""
 
 import filecmp
+import json
 import os
 import subprocess
 import sys
@@ -87,6 +88,16 @@ def test_another_run_is_refused_and_restart_discards(model, views, reference, tm
     assert _same_tree(reference, out) == []
 
 
+def _export_order(folder) -> list:
+    """The files of an output in the order the export moves them into place (sorted walk)."""
+    order = []
+    for root, dirs, files in os.walk(folder):
+        dirs.sort()
+        rel = os.path.relpath(root, folder)
+        order += [os.path.normpath(os.path.join(rel, f)) for f in sorted(files) if f != folders.OUTPUT_MARK]
+    return order
+
+
 def _infer(out, *extra, kill=None):
     env = dict(os.environ, VGGT3_KILL_AT=kill or "")
     return subprocess.run([sys.executable, os.path.join(ROOT, "infer.py"), EXAMPLE, "--out-of-core", "--stream-chunk",
@@ -108,4 +119,17 @@ def test_sigkill_in_each_phase_then_the_same_command(tmp_path):
         again = _infer(out)
         assert again.returncode == 0, (at, again.stderr)
         assert _same_tree(ref, out) == [], at
+    # exports that transform predictions/ (--poses: the views' given poses, here the run's own at twice
+    # the scale), killed while moving into place, start again from the run's own arrays
+    views = json.loads((ref / "cameras.json").read_text())["views"]
+    poses = {v["name"]: (np.asarray(v["cam_from_world"]) * [1, 1, 1, 2]).tolist() for v in views[:5]}
+    (tmp_path / "poses.json").write_text(json.dumps(poses))
+    given = ("--poses", str(tmp_path / "poses.json"))
+    assert _infer(tmp_path / "ref_poses", *given).returncode == 0
+    out, moved = tmp_path / "poses_killed", _export_order(tmp_path / "ref_poses")
+    third = 1 + moved.index(next(m for m in moved if m.startswith("predictions/"))) + 2
+    assert _infer(out, *given, kill=f"export:{third}").returncode == -9  # 3 predictions files moved
+    again = _infer(out, *given)
+    assert again.returncode == 0, again.stderr
+    assert _same_tree(tmp_path / "ref_poses", out) == []
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]

@@ -11,6 +11,7 @@ import math
 import os
 import resource
 import shlex
+import shutil
 import sys
 import time
 
@@ -207,9 +208,10 @@ def _out_of_core(model, files, opts, args, run: dict, save: dict) -> dict:
     with resumable_dir(args.output, args.overwrite, fp, inputs=files, restart=args.restart) as (tmp, journal):
         if journal.resumed:
             console.say(f"continuing the interrupted run in {tmp} ({_progress(journal, model)})")
-        rec = _run(build.into_folder, model, files, opts, folder=tmp, journal=journal, **run)
+        rec = _run(build.into_folder, model, files, opts, folder=tmp, journal=journal, pristine=True, **run)
         summary = journal.get("exports") or _save(rec, tmp, args.output, **save)
         journal.record("exports", summary)
+        shutil.rmtree(os.path.join(tmp, build.PRISTINE), ignore_errors=True)
     return summary | {"out_dir": os.path.abspath(args.output)}
 
 

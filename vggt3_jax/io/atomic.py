@@ -132,9 +132,10 @@ def staged_dir(out_dir: str):
         os.makedirs(out_dir, exist_ok=True)
         for root, dirs, files in os.walk(staging.path):
             rel = os.path.relpath(root, staging.path)
+            dirs.sort()  # a fixed order: the kill tests' fault points land where they aim
             for d in dirs:
                 os.makedirs(os.path.join(out_dir, rel, d), exist_ok=True)
-            for f in files:
+            for f in sorted(files):
                 if not (rel == "." and f == folders.STAGING_MARK):
                     os.replace(os.path.join(root, f), os.path.join(out_dir, rel, f))
                     journal.fault("export")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 
 import jax
 import numpy as np
@@ -66,10 +67,12 @@ def reconstruct(model, images, options: ExecOptions | None = None, *, mode: str 
 
 
 def into_folder(model, images, opts: ExecOptions, *, folder: str, journal, mode: str, fps: float, size: int,
-                progress: bool | None = None, stats: dict | None = None) -> Reconstruction:
+                progress: bool | None = None, stats: dict | None = None, pristine: bool = False) -> Reconstruction:
     """The out-of-core run into `folder` (a `resumable_dir` staging folder), each phase recorded in
     `journal` as it completes and skipped when an interrupted run already recorded it: the images,
-    the passes and heads (`runtime.streaming`), the predictions. -> the Reconstruction in `folder`."""
+    the passes and heads (`runtime.streaming`), the predictions. -> the Reconstruction in `folder`.
+    pristine: the caller's exports that follow may transform predictions/ (its "exports" record says
+    when they are done): until then a second call puts the run's own predictions back first."""
     pred = os.path.join(folder, "predictions")
     os.makedirs(pred, exist_ok=True)
     progress = opts.progress if progress is None else progress
@@ -89,7 +92,38 @@ def into_folder(model, images, opts: ExecOptions, *, folder: str, journal, mode:
             scene.save(os.path.join(folder, "scene.npz"))
         written = [os.path.join(pred, n) for n in os.listdir(pred)]
         journal.record("predictions", files=written + ([os.path.join(folder, "scene.npz")] if scene else []))
+    if pristine and journal.get("exports") is None:
+        _pristine(pred)
     return _opened(folder)
+
+
+PRISTINE = ".pristine"  # hard links to the predictions as the run made them
+
+
+def _pristine(pred: str) -> None:
+    """Keep the predictions as the run made them (hard links, beside predictions/), or, kept already,
+    put them back: exports that transform predictions/ in place (--poses, --depth-size original) and
+    were killed midway then start again from the run's own arrays, not half-transformed ones."""
+    keep = os.path.join(os.path.dirname(pred), PRISTINE)
+    if not os.path.isdir(keep):
+        tmp = keep + ".tmp"
+        shutil.rmtree(tmp, ignore_errors=True)
+        os.makedirs(tmp)
+        for name in os.listdir(pred):
+            if os.path.isfile(os.path.join(pred, name)):
+                os.link(os.path.join(pred, name), os.path.join(tmp, name))
+        os.replace(tmp, keep)
+        return
+    names = set(os.listdir(keep))
+    for name in os.listdir(pred):
+        path = os.path.join(pred, name)
+        if name not in names:  # something a killed export added (its .derived/ arrays included)
+            shutil.rmtree(path) if os.path.isdir(path) else os.remove(path)
+    for name in names:
+        src, dst = os.path.join(keep, name), os.path.join(pred, name)
+        if not (os.path.exists(dst) and os.path.samefile(src, dst)):  # (a rename onto a link of itself does nothing)
+            os.link(src, dst + ".restore")
+            os.replace(dst + ".restore", dst)
 
 
 def _opened(folder: str) -> Reconstruction:
