@@ -83,12 +83,13 @@ def test_random_start_registers_by_the_mapper(scene):
     start = _random_start(scene)
     out = _rec(scene, start).refine()
     rep = out.refine_report
-    assert rep.path == "mapper" and rep.criterion["agreeing_pairs"] < 0.5 and rep.error is None
+    assert rep.path.startswith("mapper") and rep.criterion["agreeing_pairs"] < 0.5 and rep.error is None
+    assert "BA" not in rep.criterion["candidates"] and "mapper (COLMAP's intrinsics)" in rep.criterion["candidates"]
     assert rep.pairs_matched == 276 and rep.pairs_verified > 50 and rep.tracks > 1000
     idx = [int(n[1:-4]) for n in rep.refined]
     err = _view_rot_errors(out.extrinsic[idx], scene.extrinsic[idx])
     assert len(idx) >= 0.95 * 24 and err.max() < 1.0, (len(idx), err)
-    assert "COLMAP's incremental mapper" in rep.lines()[0] and "fit the predicted cameras (" in rep.lines()[0]
+    assert "COLMAP's incremental mapper" in rep.lines()[0] and "fit the predicted cameras (" in rep.lines()[1]
     assert rep.reproj_after_px < 0.5 and not rep.reproj_before_px < 5  # the random cameras explain nothing
     for n in rep.dropped:  # unregistered views keep their (random) predicted cameras
         np.testing.assert_array_equal(out.extrinsic[int(n[1:-4])], start[int(n[1:-4])].astype(np.float32))
@@ -175,7 +176,7 @@ def test_refinement_from_tracks(scene):
     tracker = _true_tracker(scene)
     out = rec.refine(intrinsics=intrinsics_to_original(scene.K[0], rec.frames[0]), tracker=tracker, track_queries=4)
     rep = out.refine_report
-    assert tracker.calls == [0, 8, 15, 23] and rep.source == "track head" and "(track head)" in rep.lines()[1]
+    assert tracker.calls == [0, 8, 15, 23] and rep.source == "track head" and "(track head)" in "\n".join(rep.lines())
     assert len(rep.refined) >= 23 and rep.reproj_after_px < 0.05 and rep.reproj_before_px > 1.0
     idx = [int(n[1:-4]) for n in rep.refined]
     before = _rot_errors(start[idx], scene.extrinsic[idx]).mean()

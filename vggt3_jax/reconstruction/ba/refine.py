@@ -13,8 +13,11 @@
    pycolmap's bundle adjustment (Cauchy loss) refines poses, focal lengths (unless fixed) and points,
    observations reprojecting worse than `max_reproj_px` go, the tracks are triangulated again and it runs
    again; views still missing are then registered by COLMAP's incremental mapper continuing from that
-   model (**BA + mapper**). Below: **mapper** — COLMAP's incremental mapper from scratch (its largest
-   model), its cameras starting from the prediction's intrinsics.
+   model (**BA + mapper**). Whatever the criterion says, COLMAP's incremental mapper also runs from
+   scratch (**mapper**, its cameras starting from the prediction's intrinsics; without known intrinsics
+   once more from COLMAP's own guess, as COLMAP alone does) and the model registering the most views, then
+   explaining the most observations (BA's counted 5 % up: the prediction's start is kept on a near tie),
+   is taken: refinement registers at least as many views as COLMAP alone.
 3. The result is brought into the prediction's frame and scale by a robust Sim(3) from its camera centres
    to the predicted ones (LO-RANSAC), so depth maps (in the prediction's units) and every export stay
    consistent; with `fixed_poses`, into the frame of those poses, which are held fixed in bundle adjustment.
@@ -214,23 +217,42 @@ def _run(rec, tmp, K_orig, ext, fixed, opts: Options, report, tracker, track_que
                         "agree_rot_deg": opts.agree_rot_deg, "agree_min": opts.agree_min}
     if not geoms:
         return None
-    num = len(rec.frames)
-    model = None
+    models = {}  # path -> model
     if share >= opts.agree_min and len(set(agreeing) | set(fixed)) >= 2:
-        report.path = "BA"
-        model = _adjust_from_prediction(db, tmp, ids, cameras, ext, sorted(set(agreeing) | set(fixed)), fixed, opts)
-        matched = {v for pair in geoms for v in pair}
-        if matched - set(solve.registered(model)):  # the mapper registers the views BA could not place
-            more = solve.map_views(db, tmp, fix_intrinsics=opts.fix_intrinsics, num_views=num, start=model)
-            if more is not None and more.num_reg_images() > model.num_reg_images():
-                model, report.path = more, "BA + mapper"
-                solve.adjust(model, fix_intrinsics=opts.fix_intrinsics, refine_extra=True, constant=set(fixed))
-    if model is None or model.num_reg_images() < 2:
-        report.path = "mapper"
-        model = solve.map_views(db, tmp, fix_intrinsics=opts.fix_intrinsics, num_views=num)
-    if model is None:
+        path, model = _ba_path(db, tmp, ids, cameras, ext, sorted(set(agreeing) | set(fixed)), fixed, geoms, opts)
+        models[path] = model
+    models["mapper"] = solve.map_views(db, tmp, "mapped", fix_intrinsics=opts.fix_intrinsics, num_views=len(ext))
+    if not opts.fix_intrinsics:  # COLMAP's own start (a focal length of 1.2 x the larger side), as COLMAP alone
+        database.set_cameras(db, {cid: database.camera(_default_K(cam), (cam.height, cam.width), opts.camera_model,
+                                                       cid, False) for cid, cam in cameras.items()})
+        models["mapper (COLMAP's intrinsics)"] = solve.map_views(db, tmp, "mapped_default", fix_intrinsics=False,
+                                                                 num_views=len(ext))
+    score = {k: (m.num_reg_images(), m.compute_num_observations()) for k, m in models.items() if m is not None}
+    report.criterion["candidates"] = {k: list(v) for k, v in score.items()}
+    if not score or max(score.values())[0] < 2:
         return None
-    return _into_frame(model, ext, fixed, opts, report)
+    # BA keeps the prediction's start unless another registers more views or explains 5 % more observations
+    report.path = max(score, key=lambda k: (score[k][0], score[k][1] * (1.05 if k.startswith("BA") else 1.0)))
+    return _into_frame(models[report.path], ext, fixed, opts, report)
+
+
+def _default_K(cam) -> np.ndarray:
+    f = 1.2 * max(cam.width, cam.height)
+    return np.array([[f, 0, cam.width / 2], [0, f, cam.height / 2], [0, 0, 1.0]])
+
+
+def _ba_path(db, tmp, ids, cameras, ext, views, fixed, geoms, opts: Options):
+    """BA from the predicted poses of `views`; the views it could not place then go to COLMAP's mapper
+    continuing from that model -> (path, model)."""
+    model = _adjust_from_prediction(db, tmp, ids, cameras, ext, views, fixed, opts)
+    matched = {v for pair in geoms for v in pair}
+    if matched - set(solve.registered(model)):
+        more = solve.map_views(db, tmp, "continued", fix_intrinsics=opts.fix_intrinsics, num_views=len(ext),
+                               start=model)
+        if more is not None and more.num_reg_images() > model.num_reg_images():
+            solve.adjust(more, fix_intrinsics=opts.fix_intrinsics, refine_extra=True, constant=set(fixed))
+            return "BA + mapper", more
+    return "BA", model
 
 
 def _adjust_from_prediction(db, tmp, ids, cameras, ext, views, fixed, opts: Options):

@@ -17,8 +17,8 @@ class RefineReport:
     reproj_before_px: float  # median reprojection error of the final observations, predicted cameras
     reproj_after_px: float  # the same observations, refined cameras
     source: str = "SIFT"  # where the correspondences came from: "SIFT" or "track head"
-    path: str = "none"  # "BA", "BA + mapper", "mapper" or "none"
-    criterion: dict = dataclasses.field(default_factory=dict)  # agreeing_pairs, pairs_compared, agree_deg, ...
+    path: str = "none"  # "BA", "BA + mapper", "mapper", "mapper (COLMAP's intrinsics)" or "none"
+    criterion: dict = dataclasses.field(default_factory=dict)  # agreeing_pairs, ..., candidates {path: [views, obs]}
     pairs_matched: int = 0
     pairs_verified: int = 0
     scale: float = 1.0  # of the Sim(3) that brought the refined cameras into the prediction's frame
@@ -33,7 +33,7 @@ class RefineReport:
     def to_json(self) -> dict:
         nan_free = lambda x: None if isinstance(x, float) and not np.isfinite(x) else x  # noqa: E731
         out = {k: nan_free(v) for k, v in dataclasses.asdict(self).items()}
-        out["criterion"] = {k: nan_free(v) for k, v in self.criterion.items()}
+        out["criterion"] = {k: nan_free(v) for k, v in self.criterion.items()}  # candidates: plain lists
         return out
 
     def _why(self) -> str:
@@ -52,8 +52,14 @@ class RefineReport:
             return [f"bundle adjustment: {why}; the predicted cameras are kept"]
         how = {"BA": "bundle adjustment from the predicted cameras",
                "BA + mapper": "bundle adjustment from the predicted cameras, the rest by COLMAP's mapper",
-               "mapper": "COLMAP's incremental mapper"}[self.path]
-        out = [f"bundle adjustment: {len(self.refined)} of {total} views registered by {how}, because {self._why()}",
+               "mapper": "COLMAP's incremental mapper (from the predicted intrinsics)",
+               "mapper (COLMAP's intrinsics)": "COLMAP's incremental mapper (from COLMAP's own focal length guess)"
+               }[self.path]
+        tried = ", ".join(f"{k}: {v[0]} views, {v[1]} observations" for k, v in self.criterion.get("candidates",
+                                                                                                   {}).items())
+        out = [f"bundle adjustment: {len(self.refined)} of {total} views registered by {how}",
+               f"  BA from the prediction {'tried' if 'BA' in self.path or 'BA' in tried else 'not tried'}: "
+               f"{self._why()}; chosen of {tried}: the most views, then observations (BA's counted 5 % up)",
                f"  {self.pairs_matched} view pairs matched, {self.pairs_verified} verified, {self.tracks} tracks "
                f"({self.source}); median reprojection error {self.reproj_before_px:.2f} px (predicted cameras) -> "
                f"{self.reproj_after_px:.2f} px"]

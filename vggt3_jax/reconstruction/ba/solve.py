@@ -122,10 +122,10 @@ def mapper_options(*, fix_intrinsics: bool, num_views: int) -> pycolmap.Incremen
     return opts
 
 
-def map_views(db_path, folder: str, *, fix_intrinsics: bool, num_views: int, start=None):
+def map_views(db_path, folder: str, name: str, *, fix_intrinsics: bool, num_views: int, start=None):
     """COLMAP's incremental mapper -> its largest model, or None. `start`: a model to continue from
     (the views bundle adjustment placed), the mapper then registers the others."""
-    out = os.path.join(folder, "mapped")
+    out = os.path.join(folder, name)
     os.makedirs(out, exist_ok=True)
     kw = {}
     if start is not None:
