@@ -37,9 +37,9 @@ class Attention(nnx.Module):
         qkv = self.qkv(x_bnd).reshape(b, n, 3, self.num_heads, d // self.num_heads)
         return qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
 
-    def __call__(self, x_bnd, pos_bn2=None, mix: MixArgs | None = None):
+    def __call__(self, x_bnd, pos_bn2=None, mix: MixArgs | None = None, impl: str = "auto"):
         """-> (out, None), the shape every token mixer returns. mix.token_mask [b, n] (1 = real): padded
-        tokens are excluded as keys (their own outputs are dropped)."""
+        tokens are excluded as keys (their own outputs are dropped). impl: `ops.attention.sdpa`'s."""
         token_mask = None if mix is None else mix.token_mask
         b, n, d = x_bnd.shape
         q, k, v = self.qkv_heads(x_bnd)
@@ -50,7 +50,8 @@ class Attention(nnx.Module):
         if self.entropy_ref:  # per-sequence factor on q: the real token count decides, not the padding
             n_real = n if token_mask is None else jnp.sum(token_mask, axis=-1).astype(q.dtype)
             q = q * jnp.reshape(entropy_scale(n_real, self.entropy_ref), (-1, 1, 1, 1)).astype(q.dtype)
-        o = sdpa(q, k, v, scale=1.0 / math.sqrt(d // self.num_heads), dtype=self.dtype, key_mask=token_mask)
+        o = sdpa(q, k, v, scale=1.0 / math.sqrt(d // self.num_heads), dtype=self.dtype, key_mask=token_mask,
+                 impl=impl)
         return self.proj(o.reshape(b, n, d)), None
 
 

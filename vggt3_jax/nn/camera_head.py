@@ -33,22 +33,68 @@ class CameraHead(nnx.Module):
     def __call__(self, cam_tokens_bsc, num_iterations: int | None = None, view_mask=None):
         """Camera tokens of the last layer [b, s, 2C] -> list of activated pose encodings [b, s, 9].
 
-        view_mask [b, s] (1 real, 0 padding) keeps padded views out of the trunk's attention.
+        view_mask [b, s] (1 real, 0 padding) keeps padded views out of the trunk's attention. From
+        VIEWS_PER_STEP views on, `_tiled` runs the same function with memory that grows by a few [s, 2C]
+        buffers with s (unrolled and whole it held ~50 of them: 250 MiB at 10,000 views of the tiny model).
         """
         cfg = self.cfg
         b, s, _ = cam_tokens_bsc.shape
+        iterations = num_iterations or cfg.num_iterations
+        if s >= VIEWS_PER_STEP:
+            return self._tiled(cam_tokens_bsc, iterations, MixArgs(token_mask=view_mask))
         tokens = self.token_norm(cam_tokens_bsc)
         mix = MixArgs(token_mask=view_mask)
         pred, outs = None, []
-        for _ in range(num_iterations or cfg.num_iterations):
+        for _ in range(iterations):
             # the modulation reads the raw (pre-activation) running sum, detached as in the official code
             inp = jnp.broadcast_to(self.empty_pose_tokens[...], (b, s, POSE_DIM)) if pred is None \
                 else jax.lax.stop_gradient(pred)
-            shift, scale, gate = jnp.split(self.poseLN_modulation["1"](jax.nn.silu(self.embed_pose(inp))), 3, -1)
-            h = gate * (self.adaln_norm(tokens) * (1 + scale) + shift) + tokens
+            h = self._modulated(tokens, inp)
             for blk in self.trunk:  # softmax attention across the s views
                 h, _ = blk(h, mix=mix)
             delta = self.pose_branch(self.trunk_norm(h))
             pred = delta if pred is None else pred + delta
             outs.append(activate_pose(pred, cfg.trans_act, cfg.quat_act, cfg.fl_act))
         return outs
+
+    def _tiled(self, cam_tokens_bsc, iterations: int, mix: MixArgs):
+        """The same head for many views: per-view parts VIEWS_PER_STEP views at a time, attention across
+        views in tiles, the iterations a `lax.scan` (one iteration's buffers, reused)."""
+        cfg = self.cfg
+        b, s, _ = cam_tokens_bsc.shape
+        tokens = by_views(self.token_norm, cam_tokens_bsc)
+        empty = jnp.broadcast_to(self.empty_pose_tokens[...], (b, s, POSE_DIM))
+
+        def iteration(pred, i):  # pred starts at 0: 0 + delta is delta exactly, as the first iteration's
+            h = by_views(self._modulated, tokens, jnp.where(i == 0, empty, jax.lax.stop_gradient(pred)))
+            for blk in self.trunk:
+                y, _ = blk.attn(by_views(blk.norm1, h), None, mix, impl="chunked")
+                h = by_views(blk.finish, h, y)
+            pred = pred + by_views(lambda t: self.pose_branch(self.trunk_norm(t)), h)
+            return pred, by_views(lambda p: activate_pose(p, cfg.trans_act, cfg.quat_act, cfg.fl_act), pred)
+
+        zero = jnp.zeros((b, s, POSE_DIM), jnp.promote_types(empty.dtype, tokens.dtype))
+        _, outs = jax.lax.scan(iteration, zero, jnp.arange(iterations))
+        return list(outs)
+
+    def _modulated(self, tokens, inp):
+        shift, scale, gate = jnp.split(self.poseLN_modulation["1"](jax.nn.silu(self.embed_pose(inp))), 3, -1)
+        return gate * (self.adaln_norm(tokens) * (1 + scale) + shift) + tokens
+
+
+VIEWS_PER_STEP = 1024  # from this many views on, the camera head runs its per-view parts in steps of it
+
+
+def by_views(fn, *xs_bs):
+    """fn over [b, VIEWS_PER_STEP, ...] slices of the views axis, one after another (`lax.map`): the
+    per-view parts' intermediates exist for one slice at a time. The last slice is zero-padded (each
+    view is computed on its own, so padding changes no real view) and the padding dropped."""
+    s, step = xs_bs[0].shape[1], VIEWS_PER_STEP
+    pad = -s % step
+
+    def split(x):
+        x = jnp.pad(x, [(0, 0), (0, pad)] + [(0, 0)] * (x.ndim - 2))
+        return jnp.moveaxis(x.reshape(x.shape[0], -1, step, *x.shape[2:]), 1, 0)
+
+    out = jax.lax.map(lambda args: fn(*args), tuple(split(x) for x in xs_bs))
+    return jnp.moveaxis(out, 0, 1).reshape(out.shape[1], -1, *out.shape[3:])[:, :s]

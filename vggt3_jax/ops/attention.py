@@ -27,7 +27,7 @@ PER_HEAD_MIN_KEYS = 128
 # block] tiles with an online softmax: the camera head attends across all N views, and at N = 10,000 its
 # logits would be 400 MiB per head (the streamed run's largest step by 10×); tiled, memory is flat in N.
 CHUNKED_MIN_KEYS = 8192
-CHUNK = 1024
+CHUNK = 512
 
 
 def sdpa(q_bnhk, k_bnhk, v_bnhk, *, scale: float | None = None, dtype=None, key_mask=None, impl: str = "auto"):
