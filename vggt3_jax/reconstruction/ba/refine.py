@@ -15,9 +15,9 @@
    again; views still missing are then registered by COLMAP's incremental mapper continuing from that
    model (**BA + mapper**). Whatever the criterion says, COLMAP's incremental mapper also runs from
    scratch (**mapper**, its cameras starting from the prediction's intrinsics; without known intrinsics
-   once more from COLMAP's own guess, as COLMAP alone does) and the model registering the most views, then
-   explaining the most observations (BA's counted 5 % up: the prediction's start is kept on a near tie),
-   is taken: refinement registers at least as many views as COLMAP alone.
+   once more from COLMAP's own guess and, for PINHOLE, its default SIMPLE_RADIAL model, as COLMAP alone),
+   and the model registering the most views, then explaining the most observations (BA's counted 5 %
+   up: the prediction's start is kept on a near tie), is taken.
 3. The result is brought into the prediction's frame and scale by a robust Sim(3) from its camera centres
    to the predicted ones (LO-RANSAC), so depth maps (in the prediction's units) and every export stay
    consistent; with `fixed_poses`, into the frame of those poses, which are held fixed in bundle adjustment.
@@ -223,8 +223,9 @@ def _run(rec, tmp, K_orig, ext, fixed, opts: Options, report, tracker, track_que
         models[path] = model
     models["mapper"] = solve.map_views(db, tmp, "mapped", fix_intrinsics=opts.fix_intrinsics, num_views=len(ext))
     if not opts.fix_intrinsics:  # COLMAP's own start (a focal length of 1.2 x the larger side), as COLMAP alone
-        database.set_cameras(db, {cid: database.camera(_default_K(cam), (cam.height, cam.width), opts.camera_model,
-                                                       cid, False) for cid, cam in cameras.items()})
+        model = "SIMPLE_RADIAL" if opts.camera_model == "PINHOLE" else opts.camera_model  # COLMAP's default
+        database.set_cameras(db, {cid: database.camera(_default_K(cam), (cam.height, cam.width), model, cid, False)
+                                  for cid, cam in cameras.items()})
         models["mapper (COLMAP's intrinsics)"] = solve.map_views(db, tmp, "mapped_default", fix_intrinsics=False,
                                                                  num_views=len(ext))
     score = {k: (m.num_reg_images(), m.compute_num_observations()) for k, m in models.items() if m is not None}
