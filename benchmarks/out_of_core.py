@@ -85,9 +85,11 @@ def child(args) -> dict:
     model = vggt3_jax.load_model("demo")
     paths = write_views(args.images, args.n, args.size)[: args.n]
     run = dict(size=args.size, stream_chunk=args.chunk)
-    warm = args.out + ".warm"
+    warm, kill = args.out + ".warm", os.environ.pop("VGGT3_KILL_AT", "")  # the kill aims at the timed run
     vggt3_jax.reconstruct(model, paths[: 2 * args.chunk], output_dir=warm, overwrite=True, **run)
     shutil.rmtree(warm)
+    if kill:
+        os.environ["VGGT3_KILL_AT"] = kill
     with open("/proc/self/clear_refs", "w") as f:
         f.write("5")  # reset VmHWM to the current resident size
     rss0, stats, disk = _status("VmRSS:"), {}, _DiskPeak(args.out)
@@ -178,8 +180,12 @@ def main(argv=None):
     shutil.rmtree(killed_out, ignore_errors=True)
     passes = 1 + 2 * 4  # the tiny preset: embed + 4 layers × (frame, global)
     r = _spawn(args, n, killed_out, kill=f"passes:{passes // 2 + 1}")
+    record = os.path.join(args.work, f".killed{n}.vggt3-run", "progress.json")
+    with open(record) as f:  # what the killed run had recorded
+        done = json.load(f)["done"]
     resumed = _spawn(args, n, killed_out)
-    result["kill"] = {"n": n, "killed_exit": r.returncode, "resumed_seconds": resumed["seconds"],
+    result["kill"] = {"n": n, "killed_exit": r.returncode, "recorded_when_killed": done,
+                      "resumed_seconds": resumed["seconds"],
                       "identical_to_uninterrupted": _identical(killed_out, os.path.join(args.work, f"out{n}"))}
     print(json.dumps({k: v for k, v in result.items() if k != "rows"}))
     if args.out:
