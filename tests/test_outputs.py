@@ -61,6 +61,19 @@ def test_permissions_follow_the_umask_and_a_stale_staging_folder_is_named(photos
     assert cli.main([str(photos), "--output", str(out), "--size", "70", "--overwrite", "-q"]) == 0  # ours: replaced
 
 
+def test_sigterm_after_pycolmap_is_still_ours():
+    """pycolmap's import installs glog's SIGTERM handler (a stack dump and death by the signal) over the
+    command line's; `vggt3_jax.io.colmap` puts the handler back (infer.py died mid-run in CI before)."""
+    code = ("import os, signal, sys\n"
+            "from vggt3_jax.io.atomic import install_interrupt_handler\n"
+            "install_interrupt_handler()\n"
+            "import vggt3_jax.reconstruction.core  # imports pycolmap\n"
+            "try:\n    os.kill(os.getpid(), signal.SIGTERM)\n    signal.pause()\n"
+            "except KeyboardInterrupt:\n    sys.exit(43)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 43 and "SIGTERM" not in r.stderr, (r.returncode, r.stderr[-2000:])
+
+
 def _unshare_ok() -> bool:
     try:
         return subprocess.run(["unshare", "-rm", "true"], capture_output=True, timeout=30).returncode == 0

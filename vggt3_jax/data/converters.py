@@ -10,6 +10,7 @@ import numpy as np
 
 from vggt3_jax.data.images import IMAGE_EXTS, InputError, read_image
 from vggt3_jax.data.scenes import SceneData
+from vggt3_jax.io.colmap import pycolmap
 
 
 def from_colmap(sparse_dir: str, image_dir: str, depth_dir: str | None = None, depth_scale: float = 1.0,
@@ -18,7 +19,6 @@ def from_colmap(sparse_dir: str, image_dir: str, depth_dir: str | None = None, d
     one per image (`read_depth_map`: COLMAP's NAME.geometric.bin / .photometric.bin, .npy, 16-bit .png,
     MegaDepth's .h5; values × depth_scale = depth along the optical axis). Distortion is ignored (each
     camera's calibration matrix is used): give undistorted images (`colmap image_undistorter`)."""
-    import pycolmap
 
     if not os.path.isdir(sparse_dir):
         raise InputError(f"{sparse_dir}: no such folder; expected a COLMAP sparse model (cameras/images.bin|txt)")

@@ -14,6 +14,7 @@ import numpy as np
 from vggt3_jax.data.images import VIDEO_EXTS, needs_reorienting, read_image
 from vggt3_jax.io import folders
 from vggt3_jax.io.atomic import replaced_dir, staged_dir, write_json  # noqa: F401  (the exports' writers)
+from vggt3_jax.io.colmap import pycolmap
 
 staged_output = staged_dir  # the folder writer of every export
 
@@ -110,7 +111,6 @@ def write_colmap(folder: str, names, orig_hw, K_orig, extrinsic, xyz, rgb, uv_or
     image sizes, each 3-D point observed by the pixel it came from. One `camera_model` camera per image
     (zero distortion), or with `shared` one for all (view 0's; every image must have its size).
     params: {view index: the model's parameters} where something estimated them (bundle adjustment)."""
-    import pycolmap
 
     camera_params(camera_model, K_orig[0])  # the model name checked before anything is written
     if shared and len({tuple(hw) for hw in orig_hw}) > 1:

@@ -19,6 +19,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from vggt3_jax.data.images import InputError
+from vggt3_jax.io.colmap import pycolmap
 from vggt3_jax.reconstruction.blocks import with_cameras
 from vggt3_jax.reconstruction.poses import read_poses
 
@@ -92,7 +93,6 @@ def _sim3d(result) -> Sim3:
 def _least_squares(src, dst, rotation=None) -> Sim3:
     """Umeyama (pycolmap.estimate_sim3d), or s and t alone for a known rotation."""
     if rotation is None:
-        import pycolmap
 
         est = pycolmap.estimate_sim3d(src, dst)
         if est is not None:
@@ -121,7 +121,6 @@ def fit(pred_ext, given_ext, names: list[str], seed: int = 0):
                          "distinct centres to fix the scale")
     sv = [np.linalg.svd(c - c.mean(0), compute_uv=False) for c in (src, dst)]
     if len(src) >= 3 and min(v[1] / v[0] for v in sv) > COLLINEAR:
-        import pycolmap
 
         opts = pycolmap.RANSACOptions()
         opts.max_error, opts.random_seed = INLIER_FRACTION * spread, seed

@@ -19,6 +19,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from vggt3_jax.data.images import InputError
+from vggt3_jax.io.colmap import pycolmap
 
 GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 
@@ -61,7 +62,6 @@ def _colmap_txt(path: str) -> dict:
 def _colmap_model(folder: str) -> dict:
     if os.path.isfile(os.path.join(folder, "images.txt")):
         return _colmap_txt(os.path.join(folder, "images.txt"))
-    import pycolmap
 
     try:
         rec = pycolmap.Reconstruction(folder)

@@ -12,9 +12,9 @@ import sys
 
 import cv2
 import numpy as np
-import pycolmap
 from tqdm import tqdm
 
+from vggt3_jax.io.colmap import pycolmap
 from vggt3_jax.reconstruction.ba.geometry import original_gray
 
 NAME = "{:06d}.png"

@@ -10,8 +10,8 @@ from __future__ import annotations
 import os
 
 import numpy as np
-import pycolmap
 
+from vggt3_jax.io.colmap import pycolmap
 from vggt3_jax.reconstruction.ba.database import NAME, native_quiet
 from vggt3_jax.reconstruction.ba.geometry import project
 
