@@ -178,7 +178,9 @@ def main(argv=None):
     n = args.kill_at or max(args.views)
     killed_out = os.path.join(args.work, f"killed{n}")
     shutil.rmtree(killed_out, ignore_errors=True)
-    passes = 1 + 2 * 4  # the tiny preset: embed + 4 layers × (frame, global)
+    import vggt3_jax
+
+    passes = 1 + 2 * vggt3_jax.preset("tiny_ttt").aggregator.depth  # embed + layers × (frame, global)
     r = _spawn(args, n, killed_out, kill=f"passes:{passes // 2 + 1}")
     record = os.path.join(args.work, f".killed{n}.vggt3-run", "progress.json")
     with open(record) as f:  # what the killed run had recorded

@@ -233,8 +233,7 @@ def finished(app, browser):
     the_app, url = app
     sid = _open(browser, url)
     photos = [os.path.join(PHOTOS, n) for n in sorted(os.listdir(PHOTOS))[:3]]
-    browser.find_element("css selector", "#files").send_keys("\n".join(photos))
-    _wait(lambda: len(browser.find_elements("css selector", "#uploads li")) == 3, what="three uploads")
+    _upload(browser, photos)
     browser.find_element("css selector", "#conf").clear()
     browser.find_element("css selector", "#conf").send_keys("30")
     _save(browser, "app_before.png")
@@ -295,13 +294,18 @@ def test_viewer_of_a_saved_folder_renders_framed(browser, finished):
         server.stop()
 
 
+
+def _upload(browser, paths):
+    """The files chosen in the page's picker, waited for until the page lists them all."""
+    browser.find_element("css selector", "#files").send_keys("\n".join(paths))
+    _wait(lambda: len(browser.find_elements("css selector", "#uploads li")) == len(paths),
+          what=f"{len(paths)} uploads")
+
 @pytest.mark.slow
 def test_bundle_adjustment_from_the_page_shows_both_cameras(app, browser):
     the_app, url = app
     sid = _open(browser, url)
-    browser.find_element("css selector", "#files").send_keys(
-        "\n".join(os.path.join(EXAMPLE, n) for n in sorted(os.listdir(EXAMPLE))[:4]))
-    _wait(lambda: len(browser.find_elements("css selector", "#uploads li")) == 4, what="four uploads")
+    _upload(browser, [os.path.join(EXAMPLE, n) for n in sorted(os.listdir(EXAMPLE))[:4]])
     browser.find_element("css selector", "#ba").click()
     browser.find_element("css selector", "#focal").send_keys("60")
     browser.find_element("css selector", "#run").click()
@@ -323,9 +327,7 @@ def test_bundle_adjustment_from_the_page_shows_both_cameras(app, browser):
 def test_a_worker_that_dies_fails_its_run_in_the_page_and_is_replaced(app, browser):
     the_app, url = app
     sid = _open(browser, url)
-    browser.find_element("css selector", "#files").send_keys(
-        "\n".join(os.path.join(EXAMPLE, n) for n in sorted(os.listdir(EXAMPLE))[:4]))
-    _wait(lambda: len(browser.find_elements("css selector", "#uploads li")) == 4, what="four uploads")
+    _upload(browser, [os.path.join(EXAMPLE, n) for n in sorted(os.listdir(EXAMPLE))[:4]])
     browser.find_element("css selector", "#run").click()
     _wait(lambda: the_app.sessions[sid].state == "running", 60, "the run to start")
     dead = the_app.worker

@@ -10,6 +10,7 @@ from vggt3_jax.config import CameraHeadConfig
 from vggt3_jax.config.options import MixArgs
 from vggt3_jax.nn.blocks import Attention, Block
 from vggt3_jax.nn.layers import Mlp, Precision, layer_norm, linear
+from vggt3_jax.ops import attention
 from vggt3_jax.ops.activations import activate_pose
 
 POSE_DIM = 9  # absT_quaR_FoV
@@ -89,12 +90,5 @@ def by_views(fn, *xs_bs):
     """fn over [b, VIEWS_PER_STEP, ...] slices of the views axis, one after another (`lax.map`): the
     per-view parts' intermediates exist for one slice at a time. The last slice is zero-padded (each
     view is computed on its own, so padding changes no real view) and the padding dropped."""
-    s, step = xs_bs[0].shape[1], VIEWS_PER_STEP
-    pad = -s % step
-
-    def split(x):
-        x = jnp.pad(x, [(0, 0), (0, pad)] + [(0, 0)] * (x.ndim - 2))
-        return jnp.moveaxis(x.reshape(x.shape[0], -1, step, *x.shape[2:]), 1, 0)
-
-    out = jax.lax.map(lambda args: fn(*args), tuple(split(x) for x in xs_bs))
-    return jnp.moveaxis(out, 0, 1).reshape(out.shape[1], -1, *out.shape[3:])[:, :s]
+    out = jax.lax.map(lambda args: fn(*args), tuple(attention.blocks(x, VIEWS_PER_STEP) for x in xs_bs))
+    return attention.unblocks(out, xs_bs[0].shape[1])

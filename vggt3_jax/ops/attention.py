@@ -88,11 +88,16 @@ def attention_per_head(q_bnhk, k_bnhk, v_bnhk, *, scale: float, key_mask=None):
     return jnp.moveaxis(out_hbnk, 0, 2)
 
 
-def _blocks(x, size: int, fill=0):
+def blocks(x, size: int, fill=0):
     """[b, n, ...] -> [n / size, b, size, ...], n padded up to a multiple of size with `fill`."""
     pad = -x.shape[1] % size
     x = jnp.pad(x, [(0, 0), (0, pad)] + [(0, 0)] * (x.ndim - 2), constant_values=fill)
     return jnp.moveaxis(x.reshape(x.shape[0], -1, size, *x.shape[2:]), 1, 0)
+
+
+def unblocks(x, n: int):
+    """The inverse of `blocks`: [n / size, b, size, ...] -> [b, n, ...], the padding dropped."""
+    return jnp.moveaxis(x, 0, 1).reshape(x.shape[1], -1, *x.shape[3:])[:, :n]
 
 
 def attention_chunked(q_bnhk, k_bnhk, v_bnhk, *, scale: float, key_mask=None, block: int | None = None):
@@ -104,7 +109,7 @@ def attention_chunked(q_bnhk, k_bnhk, v_bnhk, *, scale: float, key_mask=None, bl
     acc = jnp.promote_types(q_bnhk.dtype, jnp.float32)
     floor = jnp.finfo(acc).min
     keep = jnp.ones(k_bnhk.shape[:2], bool) if key_mask is None else key_mask.astype(bool)
-    ks, vs, keeps = _blocks(k_bnhk, block), _blocks(v_bnhk, block), _blocks(keep, block, fill=False)
+    ks, vs, keeps = blocks(k_bnhk, block), blocks(v_bnhk, block), blocks(keep, block, fill=False)
 
     def query_block(q):  # [b, block, h, k]
         def step(carry, kv):
@@ -121,8 +126,7 @@ def attention_chunked(q_bnhk, k_bnhk, v_bnhk, *, scale: float, key_mask=None, bl
         (o, den, _), _ = jax.lax.scan(step, init, (ks, vs, keeps))
         return jnp.moveaxis(o / den[..., None], 1, 2).astype(v_bnhk.dtype)  # [b, block, h, k]
 
-    out = jax.lax.map(query_block, _blocks(q_bnhk, block))  # [n / block, b, block, h, k]
-    return jnp.moveaxis(out, 0, 1).reshape(b, -1, h, k)[:, :n]
+    return unblocks(jax.lax.map(query_block, blocks(q_bnhk, block)), n)
 
 
 def attention_reference(q_bnhk, k_bnhk, v_bnhk, *, scale: float, key_mask=None):

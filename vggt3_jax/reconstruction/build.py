@@ -58,8 +58,9 @@ def reconstruct(model, images, options: ExecOptions | None = None, *, mode: str 
         sink = MemorySink()
         scene = _run_into(model, arr, opts, sink, stats)
         return Reconstruction({k: np.asarray(v)[0] for k, v in sink.arrays().items()}, frames, scene)
-    paths = list_inputs(images)[0] if _is_paths(images) else []
+    images = list_inputs(images)[0] if _is_paths(images) else images  # folders listed once, here
     fp = fingerprint(model, images, opts, mode=mode, fps=fps, size=size)
+    paths = images if _is_paths(images) else []
     with resumable_dir(output_dir, overwrite, fp, inputs=paths, restart=restart) as (tmp, journal):
         into_folder(model, images, opts, folder=tmp, journal=journal, mode=mode, fps=fps, size=size, progress=progress,
                     stats=stats)
@@ -134,15 +135,15 @@ def _opened(folder: str) -> Reconstruction:
 
 def fingerprint(model, images, opts: ExecOptions, **load) -> dict:
     """What makes two runs the same run (a resumed run must be): the model's config and a digest of its
-    weights, the inputs (paths with size and modification time, or an array's bytes), the options."""
+    weights, the inputs (image/video files, as `list_inputs` lists them, with size and modification
+    time; or an array's bytes), the options."""
     h = hashlib.blake2b(repr(model.config).encode(), digest_size=16)
     for leaf in jax.tree.leaves(model.state):
         flat = np.asarray(leaf).reshape(-1)
         h.update(f"{leaf.shape}{leaf.dtype}".encode())
         h.update(np.ascontiguousarray(flat[:: max(1, flat.size // 65536)]).tobytes())
     if _is_paths(images):
-        files = list_inputs(images)[0]
-        inputs = [[os.path.realpath(f), os.stat(f).st_size, os.stat(f).st_mtime_ns] for f in files]
+        inputs = [[os.path.realpath(f), st.st_size, st.st_mtime_ns] for f, st in ((f, os.stat(f)) for f in images)]
     else:
         inputs = hashlib.blake2b(np.ascontiguousarray(images, np.float32).tobytes(), digest_size=16).hexdigest()
     mesh = None if opts.mesh is None else dict(opts.mesh.shape)

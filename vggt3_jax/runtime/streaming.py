@@ -16,6 +16,7 @@ each device streams its own share of every minibatch.
 from __future__ import annotations
 
 import functools
+import os
 
 import jax
 import jax.numpy as jnp
@@ -274,7 +275,7 @@ class _Streamed:
 
     def _weights(self, block, tokens):
         """The layer's fitted fast weights: fitted here (and saved when resumable), or the saved ones."""
-        path = None if self.journal is None else self.host.ref(f"fast_weights{self.layer}")[:-4] + ".npz"
+        path = None if self.journal is None else os.path.join(self.host.folder, f"fast_weights{self.layer}.npz")
         if self._skips() and path is not None:
             tree = jax.tree.structure(block.attn.initial_weights(self.mask.shape[0], jnp.float32))
             with np.load(path) as z:
