@@ -16,6 +16,8 @@ from vggt3_jax.checkpoints import saved
 from vggt3_jax.checkpoints.convert import CheckpointMismatchError, check, convert, mapping
 from vggt3_jax.checkpoints.load import abstract_module as _abstract
 from vggt3_jax.checkpoints.readers import StateDict, read_state_dict
+from vggt3_jax.data.images import InputError
+from vggt3_jax.io import folders
 
 
 def _spec_shapes(name):
@@ -123,7 +125,7 @@ def test_config_from_json_file_and_auto_detection(vggt_tiny_weights, vggt_tiny_m
 
 def test_orbax_round_trip_is_exact(vggt_tiny_model, tmp_path):
     path = vggt_tiny_model.save(str(tmp_path / "saved"))
-    assert sorted(n for n in os.listdir(path) if not n.startswith(".")) == ["params", saved.MARKER]
+    assert sorted(os.listdir(path)) == sorted(["params", saved.MARKER, folders.OUTPUT_MARK])
     with open(os.path.join(path, saved.MARKER)) as f:
         assert json.load(f)["config"]["name"] == "tiny"
     loaded = vggt3_jax.load_model(path)
@@ -131,7 +133,7 @@ def test_orbax_round_trip_is_exact(vggt_tiny_model, tmp_path):
     a, b = vggt_tiny_model(ref["images"]), loaded(ref["images"])
     for k in ("pose_enc", "depth", "world_points_conf"):
         np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]))
-    with pytest.raises((FileExistsError, ValueError), match="already exists|not empty"):  # io.folders says which
+    with pytest.raises(InputError, match="the output folder is not empty"):
         vggt_tiny_model.save(path)
 
 
