@@ -132,12 +132,15 @@ class App:
         self.lock, self.closing = threading.Lock(), False
         self.ctx = multiprocessing.get_context("spawn")  # a fresh interpreter: no forked JAX threads
         self._start_worker()
-        threading.Thread(target=self._follow, daemon=True).start()
+        threading.Thread(target=self._watch, daemon=True).start()
 
     def _start_worker(self) -> None:
+        """A worker with queues (and a thread following its events) of its own: one killed mid-write
+        leaves a half message in its events pipe, on which a read would wait for ever."""
         self.jobs, self.events = self.ctx.Queue(), self.ctx.Queue()
         self.worker = self.ctx.Process(target=worker_main, args=(self.jobs, self.events), daemon=True)
         self.worker.start()
+        threading.Thread(target=self._follow, args=(self.worker, self.events), daemon=True).start()
 
     def new_session(self) -> str:
         sid = secrets.token_hex(8)
@@ -189,18 +192,24 @@ class App:
         self.jobs.put(dict(opts, session=sid, files=[s.uploads[n] for n in sorted(s.uploads)],
                            output=os.path.join(s.folder, "result")))
 
-    def _follow(self) -> None:
+    def _watch(self) -> None:
+        """A worker that died is replaced (checked apart from the event reader, which a half-written
+        message of the dead worker can block)."""
         while not self.closing:
+            time.sleep(0.5)
+            if not self.worker.is_alive() and not self.closing:
+                self._lost_worker()
+
+    def _follow(self, worker, events) -> None:
+        while not self.closing and worker is self.worker:
             try:
-                sid, kind, payload = self.events.get(timeout=1.0)
-            except queue.Empty:  # all its events are read: a worker that died now is known dead
-                if not self.worker.is_alive() and not self.closing:
-                    self._lost_worker()
+                sid, kind, payload = events.get(timeout=1.0)
+            except queue.Empty:
                 continue
             except (EOFError, OSError, ValueError):  # the queue is closed (the server is stopping)
                 return
             s = self.sessions.get(sid)
-            if s is None:
+            if s is None or worker is not self.worker:  # (a replaced worker's last events are stale)
                 continue
             if kind == "phase":
                 s.state, s.phase = "running", payload
