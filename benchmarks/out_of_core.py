@@ -10,7 +10,8 @@ N of a folder of synthetic photos (a textured pan, PNG) with `reconstruct(output
 --chunk at a time, after a warm-up run on 2 minibatches that compiles every step (the minibatch shape
 is the same at every N). Measured around the timed run: wall seconds; the host's peak resident memory
 less the resident memory before it (the kernel's VmHWM, reset through /proc/self/clear_refs); the
-device footprint XLA assigns to the largest step (compiled memory analysis, `stats`); the staging
+device footprint XLA assigns to the largest step (compiled memory analysis, `stats`); the resident
+memory's peak in each phase (the layers, the camera head, the dense heads and what follows); the staging
 folder's peak disk use (polled every 0.2 s) and the finished outputs' bytes. Then, at --kill-at, the
 run is killed with SIGKILL (VGGT3_KILL_AT=passes:K, halfway through the mapping passes), started again
 and timed, and its outputs compared byte for byte with the uninterrupted run's. Linux only.
@@ -64,6 +65,32 @@ def write_views(folder: str, n: int, size: int) -> list[str]:
     return paths
 
 
+class _Phases(threading.Thread):
+    """The peak resident memory (less `rss0`) before, during and after the camera head (RSS polled every
+    20 ms): which phase sets the host peak."""
+
+    def __init__(self, rss0: int):
+        super().__init__(daemon=True)
+        self.rss0, self.phase, self.peaks, self.stop = rss0, "layers", {}, threading.Event()
+
+    def run(self):
+        while not self.stop.wait(0.02):
+            rss = _status("VmRSS:") - self.rss0
+            self.peaks[self.phase] = max(self.peaks.get(self.phase, 0), rss)
+
+    def around_camera(self, fn):
+        def wrapped(*args, **kw):
+            self.phase = "camera head"
+            try:
+                return fn(*args, **kw)
+            finally:
+                self.phase = "dense heads and after"
+        return wrapped
+
+    def mib(self) -> dict:
+        return {k: round(v / 2**20, 1) for k, v in self.peaks.items()}
+
+
 class _DiskPeak(threading.Thread):
     """The peak disk use of the folders beside `out` whose name starts with '.<out name>.' (staging)."""
 
@@ -81,6 +108,7 @@ class _DiskPeak(threading.Thread):
 def child(args) -> dict:
     """One run at N views (in its own process)."""
     import vggt3_jax
+    from vggt3_jax.runtime import streaming
 
     model = vggt3_jax.load_model("demo")
     paths = write_views(args.images, args.n, args.size)[: args.n]
@@ -93,16 +121,21 @@ def child(args) -> dict:
     with open("/proc/self/clear_refs", "w") as f:
         f.write("5")  # reset VmHWM to the current resident size
     rss0, stats, disk = _status("VmRSS:"), {}, _DiskPeak(args.out)
+    phases = _Phases(rss0)
+    streaming._camera_head = phases.around_camera(streaming._camera_head)
     disk.start()
+    phases.start()
     t = time.perf_counter()
     vggt3_jax.reconstruct(model, paths, output_dir=args.out, stats=stats, **run)
     seconds = time.perf_counter() - t
     disk.stop.set()
+    phases.stop.set()
     disk.join()
     return dict(n=args.n, seconds=round(seconds, 2), s_per_view=round(seconds / args.n, 5),
                 host_growth_mib=round((_status("VmHWM:") - rss0) / 2**20, 1),
                 device_mib=round(stats.get("peak_device_bytes", 0) / 2**20, 2),
-                staging_peak_mib=round(disk.peak / 2**20, 1), outputs_mib=round(_disk_bytes(args.out) / 2**20, 1))
+                staging_peak_mib=round(disk.peak / 2**20, 1), outputs_mib=round(_disk_bytes(args.out) / 2**20, 1),
+                host_phase_peak_mib=phases.mib())
 
 
 def _spawn(args, n: int, out: str, kill: str | None = None):

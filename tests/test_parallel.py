@@ -157,3 +157,33 @@ def test_streaming_host_offload_kinds_agree(model, mesh_shape):
         offload_kind(mesh, scratch="/tmp/spill", requested="pinned_host")
     with pytest.raises(ValueError, match="host_offload must be"):
         offload_kind(mesh, requested="gpu")
+
+
+@pytest.mark.parametrize("mesh_shape", [None, pytest.param((2, 2), marks=pytest.mark.slow)],
+                         ids=["one-device", "2x2-mesh"])
+def test_streamed_camera_head_through_host_memory(model, mesh_shape, monkeypatch):
+    """From VIEWS_PER_STEP views a streamed run's camera head runs its passes through host memory
+    (`runtime.camera_steps.HostViews`): 4 views a step here, so 13 views (16 with padding) take 4 steps,
+    and a localization's 12 mapping views go first in the head (7 steps in all, the last one padded)."""
+    from vggt3_jax.nn import camera_head
+    from vggt3_jax.runtime import camera_steps
+
+    mesh = None if mesh_shape is None else make_mesh(views=mesh_shape[1], data=mesh_shape[0])
+    images = _images(13, b=2)
+    ref = _reference(model, 13, 2)
+    scene = model.map(images[:, :12])
+    q_ref = model.query(scene, images[:, 8:])
+    steps = []
+    monkeypatch.setattr(camera_head, "VIEWS_PER_STEP", 4)
+    real_map = camera_steps.HostViews.map
+
+    def counted(self, fn, *a, **k):
+        steps.append(fn)
+        return real_map(self, fn, *a, **k)
+
+    monkeypatch.setattr(camera_steps.HostViews, "map", counted)
+    _assert_same(model(images, ttt_steps=2, stream_chunk=2, mesh=mesh), ref)
+    assert steps, "the streamed run's camera head did not run through host memory"
+    q = model.query(scene, images[:, 8:], stream_chunk=2, mesh=mesh)
+    for k in KEYS:
+        assert rel_err(q[k], q_ref[k]) <= TOL, k

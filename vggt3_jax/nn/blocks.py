@@ -37,16 +37,21 @@ class Attention(nnx.Module):
         qkv = self.qkv(x_bnd).reshape(b, n, 3, self.num_heads, d // self.num_heads)
         return qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
 
-    def __call__(self, x_bnd, pos_bn2=None, mix: MixArgs | None = None, impl: str = "auto"):
-        """-> (out, None), the shape every token mixer returns. mix.token_mask [b, n] (1 = real): padded
-        tokens are excluded as keys (their own outputs are dropped). impl: `ops.attention.sdpa`'s."""
-        token_mask = None if mix is None else mix.token_mask
-        b, n, d = x_bnd.shape
+    def heads(self, x_bnd, pos_bn2=None):
+        """q, k, v [b, n, h, k] as attended: qk-normed and rotated where the layer does."""
         q, k, v = self.qkv_heads(x_bnd)
         if self.qk_norm:
             q, k = self.q_norm(q), self.k_norm(k)
         if self.rope_freq is not None and pos_bn2 is not None:
             q, k = rope_2d(q, pos_bn2, self.rope_freq), rope_2d(k, pos_bn2, self.rope_freq)
+        return q, k, v
+
+    def __call__(self, x_bnd, pos_bn2=None, mix: MixArgs | None = None, impl: str = "auto"):
+        """-> (out, None), the shape every token mixer returns. mix.token_mask [b, n] (1 = real): padded
+        tokens are excluded as keys (their own outputs are dropped). impl: `ops.attention.sdpa`'s."""
+        token_mask = None if mix is None else mix.token_mask
+        b, n, d = x_bnd.shape
+        q, k, v = self.heads(x_bnd, pos_bn2)
         if self.entropy_ref:  # per-sequence factor on q: the real token count decides, not the padding
             n_real = n if token_mask is None else jnp.sum(token_mask, axis=-1).astype(q.dtype)
             q = q * jnp.reshape(entropy_scale(n_real, self.entropy_ref), (-1, 1, 1, 1)).astype(q.dtype)

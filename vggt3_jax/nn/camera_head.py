@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 from flax import nnx
@@ -31,18 +33,20 @@ class CameraHead(nnx.Module):
         self.adaln_norm = layer_norm(c, 1e-6, prec, rngs, affine=False)
         self.pose_branch = Mlp(c, c // 2, POSE_DIM, prec, rngs)
 
-    def __call__(self, cam_tokens_bsc, num_iterations: int | None = None, view_mask=None):
+    def __call__(self, cam_tokens_bsc, num_iterations: int | None = None, view_mask=None, views=None):
         """Camera tokens of the last layer [b, s, 2C] -> list of activated pose encodings [b, s, 9].
 
         view_mask [b, s] (1 real, 0 padding) keeps padded views out of the trunk's attention. From
-        VIEWS_PER_STEP views on, `_tiled` runs the same function with memory that grows by a few [s, 2C]
-        buffers with s (unrolled and whole it held ~50 of them: 250 MiB at 10,000 views of the tiny model).
+        VIEWS_PER_STEP views on (or whenever `views` schedules the passes: `runtime.camera_steps` runs
+        them through host memory) the head runs as `by_steps`, the same function with memory that grows
+        by a few [s, 2C] buffers with s (unrolled and whole it held ~50: 250 MiB at 10,000 views of the
+        tiny model).
         """
         cfg = self.cfg
         b, s, _ = cam_tokens_bsc.shape
         iterations = num_iterations or cfg.num_iterations
-        if s >= VIEWS_PER_STEP:
-            return self._tiled(cam_tokens_bsc, iterations, MixArgs(token_mask=view_mask))
+        if views is not None or s >= VIEWS_PER_STEP:
+            return self.by_steps(cam_tokens_bsc, iterations, view_mask, views or InMemory(self))
         tokens = self.token_norm(cam_tokens_bsc)
         mix = MixArgs(token_mask=view_mask)
         pred, outs = None, []
@@ -58,25 +62,24 @@ class CameraHead(nnx.Module):
             outs.append(activate_pose(pred, cfg.trans_act, cfg.quat_act, cfg.fl_act))
         return outs
 
-    def _tiled(self, cam_tokens_bsc, iterations: int, mix: MixArgs):
-        """The same head for many views: per-view parts VIEWS_PER_STEP views at a time, attention across
-        views in tiles, the iterations a `lax.scan` (one iteration's buffers, reused)."""
-        cfg = self.cfg
+    def by_steps(self, cam_tokens_bsc, iterations: int, view_mask, views):
+        """The same head as passes of per-view steps over VIEWS_PER_STEP views at a time (`views.map`):
+        a trunk block's attention across views needs only every view's keys and values, which one pass
+        makes whole for the next (`views.map_whole`); each step's queries come from its own views. The
+        token norm is recomputed where it is read (one [s, 2C] buffer less to keep); `views.iterate`
+        runs the refinement iterations (in memory: a `lax.scan`, one iteration's buffers reused)."""
         b, s, _ = cam_tokens_bsc.shape
-        tokens = by_views(self.token_norm, cam_tokens_bsc)
-        empty = jnp.broadcast_to(self.empty_pose_tokens[...], (b, s, POSE_DIM))
+        keep = jnp.ones((b, s), bool) if view_mask is None else view_mask.astype(bool)
 
-        def iteration(pred, i):  # pred starts at 0: 0 + delta is delta exactly, as the first iteration's
-            h = by_views(self._modulated, tokens, jnp.where(i == 0, empty, jax.lax.stop_gradient(pred)))
-            for blk in self.trunk:
-                y, _ = blk.attn(by_views(blk.norm1, h), None, mix, impl="chunked")
-                h = by_views(blk.finish, h, y)
-            pred = pred + by_views(lambda t: self.pose_branch(self.trunk_norm(t)), h)
-            return pred, by_views(lambda p: activate_pose(p, cfg.trans_act, cfg.quat_act, cfg.fl_act), pred)
+        def iteration(pred, first):  # pred starts at 0: 0 + delta is delta exactly, as the first iteration's
+            h = views.map(_modulated, (cam_tokens_bsc, pred), (first,))
+            for i in range(len(self.trunk)):
+                kv = views.map_whole(_keys_values, (h,), static=(i,))
+                h = views.map(_attended, (h,), (*kv, views.keys_mask(keep)), static=(i,), into=h)
+            return views.map(_refined, (h, pred))  # (pred, its activated pose)
 
-        zero = jnp.zeros((b, s, POSE_DIM), jnp.promote_types(empty.dtype, tokens.dtype))
-        _, outs = jax.lax.scan(iteration, zero, jnp.arange(iterations))
-        return list(outs)
+        zero = jnp.zeros((b, s, POSE_DIM), jnp.promote_types(self.empty_pose_tokens.dtype, cam_tokens_bsc.dtype))
+        return views.iterate(iteration, zero, iterations)
 
     def _modulated(self, tokens, inp):
         shift, scale, gate = jnp.split(self.poseLN_modulation["1"](jax.nn.silu(self.embed_pose(inp))), 3, -1)
@@ -86,9 +89,52 @@ class CameraHead(nnx.Module):
 VIEWS_PER_STEP = 1024  # from this many views on, the camera head runs its per-view parts in steps of it
 
 
-def by_views(fn, *xs_bs):
-    """fn over [b, VIEWS_PER_STEP, ...] slices of the views axis, one after another (`lax.map`): the
-    per-view parts' intermediates exist for one slice at a time. The last slice is zero-padded (each
-    view is computed on its own, so padding changes no real view) and the padding dropped."""
-    out = jax.lax.map(lambda args: fn(*args), tuple(attention.blocks(x, VIEWS_PER_STEP) for x in xs_bs))
-    return attention.unblocks(out, xs_bs[0].shape[1])
+# by_steps' per-view steps, fn(head, *args): functions of the module, so a jitted step compiles once
+def _modulated(head, cam_tokens, pred, first):
+    empty = jnp.broadcast_to(head.empty_pose_tokens[...], pred.shape)
+    return head._modulated(head.token_norm(cam_tokens), jnp.where(first, empty, jax.lax.stop_gradient(pred)))
+
+
+def _keys_values(head, h, i):
+    blk = head.trunk[i]
+    return blk.attn.heads(blk.norm1(h))[1:]
+
+
+def _attended(head, h, k, v, keep, i):
+    """Trunk block i for these views, attending across the keys and values of every view."""
+    blk = head.trunk[i]
+    attn = blk.attn
+    q = attn.heads(blk.norm1(h))[0]
+    o = attention.sdpa(q, k, v, scale=1.0 / math.sqrt(q.shape[-1]), dtype=attn.dtype, key_mask=keep,
+                       impl="chunked")
+    return blk.finish(h, attn.proj(o.reshape(h.shape)))
+
+
+def _refined(head, h, pred):
+    cfg = head.cfg
+    pred = pred + head.pose_branch(head.trunk_norm(h))
+    return pred, activate_pose(pred, cfg.trans_act, cfg.quat_act, cfg.fl_act)
+
+
+class InMemory:
+    """by_steps in one program: each pass a `lax.map` over [b, VIEWS_PER_STEP] slices of the views (the
+    last one zero-padded: each view is computed on its own, so padding changes no real view)."""
+
+    def __init__(self, head):
+        self.head = head
+
+    def map(self, fn, blocked, whole=(), static=(), into=None):
+        n = blocked[0].shape[1]
+        out = jax.lax.map(lambda xs: fn(self.head, *xs, *whole, *static),
+                          tuple(attention.blocks(x, VIEWS_PER_STEP) for x in blocked))
+        return jax.tree.map(lambda o: attention.unblocks(o, n), out)
+
+    def map_whole(self, fn, blocked, static=()):
+        return self.map(fn, blocked, static=static)
+
+    def keys_mask(self, keep):
+        return keep
+
+    def iterate(self, iteration, pred, iterations: int):
+        _, outs = jax.lax.scan(lambda p, i: iteration(p, i == 0), pred, jnp.arange(iterations))
+        return list(outs)

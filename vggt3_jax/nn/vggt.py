@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 from vggt3_jax import parallel
@@ -39,20 +40,23 @@ class VGGT(nnx.Module):
         out.update(self.dense(layers, hw, opts))
         return out, cam
 
-    def camera(self, cam_tokens_bsc, view_mask=None, map_cam_tokens=None) -> tuple[dict, object]:
+    def camera(self, cam_tokens_bsc, view_mask=None, map_cam_tokens=None, views=None) -> tuple[dict, object]:
         """The camera head over all views' last-layer camera tokens [b, s, 2C] -> (pose_enc and
         pose_enc_list of these views, the tokens the head attended over).
 
         map_cam_tokens [b, s_map, 2C] (localization queries): a scene's mapping views' tokens go first,
         as real views, so the queries' poses come out in the scene's frame; only the queries' poses
-        are returned, and the tokens returned are [mapping; query]."""
+        are returned, and the tokens returned are [mapping; query]. views: the head's passes scheduled
+        by the caller (`CameraHead.by_steps`); host (numpy) tokens then stay on the host."""
+        xp = np if isinstance(cam_tokens_bsc, np.ndarray) else jnp
         s_map = 0
         if map_cam_tokens is not None:
             s_map = map_cam_tokens.shape[1]
-            cam_tokens_bsc = jnp.concatenate([map_cam_tokens.astype(cam_tokens_bsc.dtype), cam_tokens_bsc], axis=1)
+            cam_tokens_bsc = xp.concatenate([map_cam_tokens.astype(cam_tokens_bsc.dtype), cam_tokens_bsc], axis=1)
             if view_mask is not None:
-                view_mask = jnp.concatenate([jnp.ones(view_mask.shape[:1] + (s_map,), view_mask.dtype), view_mask], 1)
-        pose_list = self.camera_head(cam_tokens_bsc.astype(self.param_dtype), view_mask=view_mask)
+                view_mask = xp.concatenate([xp.ones(view_mask.shape[:1] + (s_map,), view_mask.dtype), view_mask], 1)
+        pose_list = self.camera_head(cam_tokens_bsc.astype(self.param_dtype, copy=False), view_mask=view_mask,
+                                     views=views)
         pose_list = [p[:, s_map:] for p in pose_list]
         return {"pose_enc": pose_list[-1], "pose_enc_list": pose_list}, cam_tokens_bsc
 

@@ -103,18 +103,22 @@ def unblocks(x, n: int):
 def attention_chunked(q_bnhk, k_bnhk, v_bnhk, *, scale: float, key_mask=None, block: int | None = None):
     """Flash-style attention: each [block] of queries scans the keys a [block] at a time, keeping a
     running max, denominator and output (the online softmax), so no [n, m] logits exist: memory is
-    O(block²) per head whatever n and m. Padded and masked keys get a finite floor, as per_head's."""
+    O(block²) per head whatever n and m. Key blocks are slices of the keys in place (no padded copy of
+    them: the last block ends at m, and its keys an earlier block counted are masked out). Padded and
+    masked keys get a finite floor, as per_head's."""
     b, n, h, k = q_bnhk.shape
-    block = block or CHUNK
+    m = k_bnhk.shape[1]
+    block = min(block or CHUNK, m)
     acc = jnp.promote_types(q_bnhk.dtype, jnp.float32)
     floor = jnp.finfo(acc).min
-    keep = jnp.ones(k_bnhk.shape[:2], bool) if key_mask is None else key_mask.astype(bool)
-    ks, vs, keeps = blocks(k_bnhk, block), blocks(v_bnhk, block), blocks(keep, block, fill=False)
+    keep = jnp.ones((b, m), bool) if key_mask is None else key_mask.astype(bool)
 
     def query_block(q):  # [b, block, h, k]
-        def step(carry, kv):
+        def step(carry, j):
             o, den, mx = carry
-            kb, vb, keepb = kv
+            start = jnp.minimum(j * block, m - block)
+            kb, vb = (jax.lax.dynamic_slice_in_dim(t, start, block, axis=1) for t in (k_bnhk, v_bnhk))
+            keepb = jax.lax.dynamic_slice_in_dim(keep, start, block, axis=1) & (start + jnp.arange(block) >= j * block)
             s = jnp.einsum("bqhk,bmhk->bhqm", q, kb, preferred_element_type=acc) * scale
             s = jnp.where(keepb[:, None, None, :], s, floor)
             new = jnp.maximum(mx, jnp.max(s, axis=-1))
@@ -123,7 +127,7 @@ def attention_chunked(q_bnhk, k_bnhk, v_bnhk, *, scale: float, key_mask=None, bl
             return (o * fix[..., None] + pv, den * fix + jnp.sum(p, axis=-1), new), None
 
         init = (jnp.zeros((b, h, block, k), acc), jnp.zeros((b, h, block), acc), jnp.full((b, h, block), floor))
-        (o, den, _), _ = jax.lax.scan(step, init, (ks, vs, keeps))
+        (o, den, _), _ = jax.lax.scan(step, init, jnp.arange(-(-m // block)))
         return jnp.moveaxis(o / den[..., None], 1, 2).astype(v_bnhk.dtype)  # [b, block, h, k]
 
     return unblocks(jax.lax.map(query_block, blocks(q_bnhk, block)), n)

@@ -2,15 +2,16 @@
 
 Only scheduling lives here. The layer loop is the aggregator's own (`nn.aggregator.aggregate`); this
 module supplies its stages (`_Streamed`) as passes of jitted module steps over the minibatches, and
-schedules the heads (`VGGT.camera` once over all views' camera tokens, `VGGT.dense` per minibatch)
-into the caller's sink. Per layer the tokens of all views wait in host memory between passes: pinned
-host memory where the backend has it (`jax.device_put` to the `pinned_host` memory kind: the copy is
-asynchronous and each device's shard stays on its own host, so processes never gather the tokens),
-else host numpy copies, or files in the sink's scratch folder. The TTT fit is
-`FastWeightAttention.fit` with a gradient function that sums the minibatches' gradients (the fit is a
-sum over tokens); the apply is one more pass. The last minibatch is padded with masked views (the
-runtime pads to a multiple of the minibatch), so every pass reuses one compiled shape. On a mesh,
-each device streams its own share of every minibatch.
+schedules the heads (`VGGT.camera` over all views' camera tokens, its passes through host memory
+from VIEWS_PER_STEP views: `runtime.camera_steps`; `VGGT.dense` per minibatch) into the caller's sink.
+Per layer the tokens of all views wait in host memory between passes: pinned host memory where the
+backend has it (`jax.device_put` to the `pinned_host` memory kind: the copy is asynchronous and each
+device's shard stays on its own host, so processes never gather the tokens), else host numpy copies,
+or files in the sink's scratch folder. The TTT fit is `FastWeightAttention.fit` with a gradient
+function that sums the minibatches' gradients (the fit is a sum over tokens); the apply is one more
+pass. The last minibatch is padded with masked views (the runtime pads to a multiple of the
+minibatch), so every pass reuses one compiled shape. On a mesh, each device streams its own share of
+every minibatch.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from vggt3_jax import parallel
 from vggt3_jax.config.options import HOST_OFFLOAD, RunOptions
 from vggt3_jax.io.journal import fault
 from vggt3_jax.io.store import Spill, is_lazy
+from vggt3_jax.nn import camera_head
 from vggt3_jax.nn.aggregator import (
     aggregate,
     camera_tokens,
@@ -42,6 +44,7 @@ from vggt3_jax.nn.aggregator import (
 from vggt3_jax.nn.ttt_attention import FastWeightAttention
 from vggt3_jax.ops import ttt
 from vggt3_jax.ops.rope import patch_positions
+from vggt3_jax.runtime.camera_steps import HostViews
 from vggt3_jax.runtime.core import ViewSource, compiled_bytes, mesh_scope
 
 
@@ -70,6 +73,17 @@ def _update(attn, w, g, ref):
 
 def _camera(module, cam, mask, map_cam):
     return module.camera(cam, mask, map_cam)
+
+
+def _camera_head(dev, module, cam, mask, map_cam):
+    """The camera head over every view: one step, or from VIEWS_PER_STEP views (with the mapping views
+    of a localization) its passes streamed through host memory (`HostViews`)."""
+    map_cam = None if map_cam is None else np.asarray(map_cam)
+    if cam.shape[1] + (0 if map_cam is None else map_cam.shape[1]) >= camera_head.VIEWS_PER_STEP:
+        return module.camera(cam, mask, map_cam, views=HostViews(dev, module.camera_head))
+    out, cam_all = dev.run(_camera, module, dev.replicated(cam), dev.replicated(mask),
+                           None if map_cam is None else dev.replicated(map_cam))
+    return dev.down(out), dev.down(cam_all)
 
 
 @jax.jit  # jitted, not eager: an eager slice transfers its indices to the device
@@ -315,14 +329,11 @@ def _span(images, a, e):
 
 
 def _heads(dev, stages, module, kept, cam, inp, sink, progress: bool = False):
-    """The heads as `VGGT.heads` runs them, scheduled: the camera head once over every view's camera
-    token (one [b, N, 2C] step), the dense heads a minibatch at a time into the sink."""
+    """The heads as `VGGT.heads` runs them, scheduled: the camera head over every view's camera
+    token (`_camera_head`), the dense heads a minibatch at a time into the sink."""
     preds, extras = {}, {}
     if module.config.camera_head:
-        map_cam = None if inp.map_cam_tokens is None else dev.replicated(np.asarray(inp.map_cam_tokens))
-        out, cam_all = dev.run(_camera, module, dev.replicated(cam), dev.replicated(stages.mask), map_cam)
-        preds = dev.down(out)
-        extras["cam_tokens"] = dev.down(cam_all)
+        preds, extras["cam_tokens"] = _camera_head(dev, module, cam, stages.mask, inp.map_cam_tokens)
     journal = stages.journal
     done = 0 if journal is None else journal.get("heads", 0)
     spans = tqdm(stages.spans, desc="dense heads", unit="minibatch", disable=not progress, leave=False,
