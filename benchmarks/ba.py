@@ -2,12 +2,15 @@
 (pycolmap's incremental mapping of the same images, no model), on the real posed sets of ../shared/data
 (DTU scan65, Middlebury templeRing, the DeepVideoMVS HoloLens clip).
 
-    python benchmarks/ba.py [--checkpoint demo] [--sets dtu temple hololens] [--out benchmarks/results/ba.md]
+    python benchmarks/ba.py [--checkpoint demo] [--sets dtu temple hololens] [--colmap-runs 3]
+                            [--out benchmarks/results/ba.md]
 
 Prints (and writes) a markdown table per set and variant: views registered, ATE (RMSE of Sim(3)-aligned
 camera centres of the views that have a camera, in the set's units), the mean rotation error of all view
 pairs' relative poses (deg) and mAA(30) (%) over ALL view pairs — a pair with a view COLMAP alone did not
 register counts as a 180° error (no camera to give) — and the refinement's path, criterion and report.
+COLMAP alone maps the same features and matches once per seed (0 .. --colmap-runs − 1): its mapper can
+converge to different models from different seeds, so one run is no baseline.
 """
 
 from __future__ import annotations
@@ -72,15 +75,16 @@ def scores(ext, gt_ext, has=None) -> dict:
             "registered": int(has.sum())}
 
 
-def colmap_alone(paths) -> tuple[np.ndarray, np.ndarray, float]:
-    """pycolmap's own pipeline on the images, default options: SIFT, exhaustive matching, incremental mapping
-    -> (camera-from-world [S, 3, 4] (identity where not registered), registered [S], seconds)."""
+def colmap_alone(paths, seeds=(0,)) -> list[tuple[np.ndarray, np.ndarray, float]]:
+    """pycolmap's own pipeline on the images, default options: SIFT, exhaustive matching, incremental
+    mapping, the mapping once per seed (its RANSAC's: COLMAP's default seed is random, and its runs can
+    converge to different models) -> per seed (camera-from-world [S, 3, 4] (identity where not
+    registered), registered [S], seconds: the shared features and matches included)."""
     import pycolmap
 
     from vggt3_jax.reconstruction.ba.database import native_quiet
 
-    t = time.time()
-    ext, has = np.tile(np.eye(4)[:3], (len(paths), 1, 1)), np.zeros(len(paths), bool)
+    t, out = time.time(), []
     with tempfile.TemporaryDirectory(prefix="colmap_alone_") as tmp:
         names = []
         for k, p in enumerate(paths):
@@ -90,17 +94,26 @@ def colmap_alone(paths) -> tuple[np.ndarray, np.ndarray, float]:
         with native_quiet():
             pycolmap.extract_features(db, tmp, image_names=names, device=pycolmap.Device.cpu)
             pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
-            os.makedirs(os.path.join(tmp, "sparse"))
-            models = pycolmap.incremental_mapping(db, tmp, os.path.join(tmp, "sparse"))
-        if models:
-            best = max(models.values(), key=lambda m: m.num_reg_images())
-            for image_id in best.reg_image_ids():
-                k = int(best.images[image_id].name[:6])
-                ext[k], has[k] = best.images[image_id].cam_from_world().matrix(), True
-    return ext, has, time.time() - t
+        shared = time.time() - t
+        for seed in seeds:
+            t = time.time()
+            ext, has = np.tile(np.eye(4)[:3], (len(paths), 1, 1)), np.zeros(len(paths), bool)
+            opts = pycolmap.IncrementalPipelineOptions()
+            opts.random_seed = seed
+            sparse = os.path.join(tmp, f"sparse{seed}")
+            os.makedirs(sparse)
+            with native_quiet():
+                models = pycolmap.incremental_mapping(db, tmp, sparse, opts)
+            if models:
+                best = max(models.values(), key=lambda m: m.num_reg_images())
+                for image_id in best.reg_image_ids():
+                    k = int(best.images[image_id].name[:6])
+                    ext[k], has[k] = best.images[image_id].cam_from_world().matrix(), True
+            out.append((ext, has, shared + time.time() - t))
+    return out
 
 
-def run_set(model, name: str) -> list[dict]:
+def run_set(model, name: str, colmap_runs: int = 3) -> list[dict]:
     from vggt3_jax import reconstruct
     from vggt3_jax.reconstruction.ba.refine import refine
 
@@ -113,8 +126,8 @@ def run_set(model, name: str) -> list[dict]:
         has = np.isin(np.arange(len(paths)), [rec.names.index(n) for n in rep.refined])
         rows.append({**base, "variant": variant, **scores(new.extrinsic, gt_ext), "registered": int(has.sum()),
                      "report": rep, "seconds": rep.seconds})
-    ext, has, seconds = colmap_alone(paths)
-    rows.append({**base, "variant": "COLMAP alone", **scores(ext, gt_ext, has), "seconds": seconds})
+    for seed, (ext, has, seconds) in enumerate(colmap_alone(paths, range(colmap_runs))):
+        rows.append({**base, "variant": f"COLMAP alone, seed {seed}", **scores(ext, gt_ext, has), "seconds": seconds})
     return rows
 
 
@@ -139,6 +152,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", default="demo")
     ap.add_argument("--sets", nargs="+", default=list(SETS), choices=list(SETS))
+    ap.add_argument("--colmap-runs", type=int, default=3, help="COLMAP alone's mapping from this many seeds")
     ap.add_argument("--out", default=None, help="also write the table to this markdown file")
     args = ap.parse_args(argv)
     if not os.path.isdir(DATA):
@@ -151,7 +165,7 @@ def main(argv=None) -> int:
     pycolmap.logging.minloglevel = 2  # bundle adjustment's progress lines
     t = time.time()
     model = vggt3_jax.load_model(args.checkpoint, progress=False)
-    rows = [r for name in args.sets for r in run_set(model, name)]
+    rows = [r for name in args.sets for r in run_set(model, name, args.colmap_runs)]
     text = (f"checkpoint `{args.checkpoint}` ({model.config.name}, {model.config.dino.img_size} px), pycolmap "
             f"{pycolmap.__version__}, {time.time() - t:.0f} s in all\n\n" + table(rows))
     print(text)

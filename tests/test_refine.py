@@ -300,3 +300,25 @@ def test_intrinsics_files(tmp_path):
         read_intrinsics(str(tmp_path / "two.txt"), frames)
     with pytest.raises(InputError, match="expected a positive focal length"):
         from_focal(-3, frames)
+
+
+def test_the_choice_between_candidate_models():
+    """`choose`: the most views first; then, of the models within 10 % of the most observations, BA if
+    its error is within 25 % of the lowest, else the lowest-error run from COLMAP's own intrinsics, else
+    the lowest-error run. The numbers are COLMAP's mapper on the HoloLens clip from seeds 0-3 (seed 0
+    converged to a model 28° off that explains the most observations) and refine's runs on templeRing."""
+    from vggt3_jax.reconstruction.ba.refine import choose
+
+    runs = {"mapper": (30, 11227, 0.737), "mapper, seed 1": (30, 11011, 0.500), "mapper, seed 2": (30, 10952, 0.501),
+            "mapper, seed 3": (30, 9775, 0.489)}
+    assert choose(runs) == "mapper, seed 1"  # seed 3's lower error explains 13 % fewer observations
+    assert choose({**runs, "mapper (COLMAP's intrinsics)": (29, 12000, 0.3)}) == "mapper, seed 1"  # fewer views
+    assert choose({**runs, "BA": (30, 10500, 0.6)}) == "BA"  # within 25 % of the lowest error: the prediction's
+    assert choose({**runs, "BA": (30, 10500, 0.65)}) == "mapper, seed 1"
+    assert choose({**runs, "BA": (30, 9000, 0.3)}) == "mapper, seed 1"  # 20 % fewer observations
+    own = {f"mapper (COLMAP's intrinsics){s}": v for s, v in (("", (30, 11100, 0.74)), (", seed 1", (30, 11000, 0.52)))}
+    assert choose({**runs, **own}) == "mapper (COLMAP's intrinsics), seed 1"
+    temple = {"mapper": (47, 46269, 0.293), "mapper, seed 1": (47, 47523, 0.298),
+              "mapper (COLMAP's intrinsics)": (47, 47509, 0.296), "BA + mapper": (42, 17466, 0.539)}
+    assert choose(temple) == "mapper (COLMAP's intrinsics)"
+    assert choose({**temple, "mapper": (47, 53000, 0.293)}) == "mapper"  # 10 % more observations

@@ -15,9 +15,11 @@
    again; views still missing are then registered by COLMAP's incremental mapper continuing from that
    model (**BA + mapper**). Whatever the criterion says, COLMAP's incremental mapper also runs from
    scratch (**mapper**, its cameras starting from the prediction's intrinsics; without known intrinsics
-   once more from COLMAP's own guess and, for PINHOLE, its default SIMPLE_RADIAL model, as COLMAP alone),
-   and the model registering the most views, then explaining the most observations (BA's counted 5 %
-   up: the prediction's start is kept on a near tie), is taken.
+   also from COLMAP's own guess and, for PINHOLE, its default SIMPLE_RADIAL model, as COLMAP alone),
+   `mapper_runs` times from each start with different seeds. Of the models registering the most views
+   and explaining at least 90 % of the most observations, BA's is taken if its mean reprojection error
+   is within 25 % of the lowest (a near tie keeps the prediction's start), else the lowest-error run
+   from COLMAP's own intrinsics, else the lowest-error run (`choose`).
 3. The result is brought into the prediction's frame and scale by a robust Sim(3) from its camera centres
    to the predicted ones (LO-RANSAC), so depth maps (in the prediction's units) and every export stay
    consistent; with `fixed_poses`, into the frame of those poses, which are held fixed in bundle adjustment.
@@ -85,6 +87,7 @@ class Options:
     min_inliers: int
     verify_px: float
     progress: bool
+    mapper_runs: int = 2
 
 
 def refine(rec, *, intrinsics=None, fix_intrinsics: bool | None = None, shared_camera: bool = False,
@@ -92,7 +95,7 @@ def refine(rec, *, intrinsics=None, fix_intrinsics: bool | None = None, shared_c
            max_features: int = 8192, max_pairs: int = 20, exhaustive_up_to: int = 64, agree_deg: float = 2.0,
            agree_rot_deg: float = 10.0, agree_min: float = 0.5, max_reproj_px: float | None = None,
            min_inliers: int = 16, verify_px: float = 4.0, tracker=None, track_queries: int = 4,
-           track_points: int = 512):
+           track_points: int = 512, mapper_runs: int = 2):
     """Refined cameras for `rec` -> (a new Reconstruction, RefineReport). See the module docstring.
 
     intrinsics: known K at the original image size ([3, 3] or [S, 3, 3]); they replace the predicted
@@ -107,6 +110,8 @@ def refine(rec, *, intrinsics=None, fix_intrinsics: bool | None = None, shared_c
     progress: bars over feature extraction and the view pairs matched (or the query views tracked).
     agree_deg, agree_rot_deg, agree_min: the criterion choosing BA or the mapper (module docstring).
     max_reproj_px: observations reprojecting worse go (original pixels; default 4 px at 1024 px, at least 2).
+    mapper_runs: how many times COLMAP's mapper runs from scratch from each start, each from its own
+    seed (one run can converge to a wrong model; `choose` says which model is taken).
     tracker: correspondences from a track head (`tracks.model_tracker`) instead of SIFT: `track_points`
     corners in each of `track_queries` query views, followed through every view.
     """
@@ -117,7 +122,8 @@ def refine(rec, *, intrinsics=None, fix_intrinsics: bool | None = None, shared_c
     side = max(max(f.orig_hw) for f in rec.frames)
     opts = Options((known if fix_intrinsics is None else bool(fix_intrinsics)), bool(shared_camera), camera_model,
                    max_features, max_pairs, exhaustive_up_to, agree_deg, agree_rot_deg, agree_min,
-                   max_reproj_px or max(2.0, 4.0 * side / 1024), min_inliers, verify_px, progress)
+                   max_reproj_px or max(2.0, 4.0 * side / 1024), min_inliers, verify_px, progress,
+                   max(1, int(mapper_runs)))
     K_orig = (np.broadcast_to(np.asarray(intrinsics, np.float64), (len(rec.frames), 3, 3)).copy() if known else
               np.stack([intrinsics_to_original(k, f) for k, f in zip(rec.intrinsic.astype(np.float64), rec.frames)]))
     if shared_camera:  # one camera: the views' mean
@@ -221,20 +227,55 @@ def _run(rec, tmp, K_orig, ext, fixed, opts: Options, report, tracker, track_que
     if share >= opts.agree_min and len(set(agreeing) | set(fixed)) >= 2:
         path, model = _ba_path(db, tmp, ids, cameras, ext, sorted(set(agreeing) | set(fixed)), fixed, geoms, opts)
         models[path] = model
-    models["mapper"] = solve.map_views(db, tmp, "mapped", fix_intrinsics=opts.fix_intrinsics, num_views=len(ext))
+    _mapped(models, "mapper", db, tmp, opts, len(ext))
     if not opts.fix_intrinsics:  # COLMAP's own start (a focal length of 1.2 x the larger side), as COLMAP alone
         model = "SIMPLE_RADIAL" if opts.camera_model == "PINHOLE" else opts.camera_model  # COLMAP's default
         database.set_cameras(db, {cid: database.camera(_default_K(cam), (cam.height, cam.width), model, cid, False)
                                   for cid, cam in cameras.items()})
-        models["mapper (COLMAP's intrinsics)"] = solve.map_views(db, tmp, "mapped_default", fix_intrinsics=False,
-                                                                 num_views=len(ext))
-    score = {k: (m.num_reg_images(), m.compute_num_observations()) for k, m in models.items() if m is not None}
+        _mapped(models, "mapper (COLMAP's intrinsics)", db, tmp, opts, len(ext))
+    score = {k: (m.num_reg_images(), m.compute_num_observations(), m.compute_mean_reprojection_error())
+             for k, m in models.items() if m is not None}
     report.criterion["candidates"] = {k: list(v) for k, v in score.items()}
     if not score or max(score.values())[0] < 2:
         return None
-    # BA keeps the prediction's start unless another registers more views or explains 5 % more observations
-    report.path = max(score, key=lambda k: (score[k][0], score[k][1] * (1.05 if k.startswith("BA") else 1.0)))
-    return _into_frame(models[report.path], ext, fixed, opts, report)
+    chosen = choose(score)
+    report.path, report.criterion["chosen"] = chosen.split(", seed")[0], chosen
+    return _into_frame(models[chosen], ext, fixed, opts, report)
+
+
+def choose(score: dict) -> str:
+    """The candidate {name: (views, observations, mean reprojection px)} taken, of those registering the
+    most views and explaining at least CLOSE_OBS of the most observations among them: BA from the
+    prediction if its error is within BA_EDGE of the lowest (a near tie keeps the prediction's start),
+    else the mapper run from COLMAP's own intrinsics with the lowest error, else any mapper run's lowest.
+    Observations alone mislead: a run that converged to a wrong model can explain more of them, worse (on
+    the HoloLens clip 11,227 at 0.74 px and 28° off, against 11,011 at 0.50 px and 0.7°). Started from
+    the demo model's intrinsics, the mapper lands a few degrees off where COLMAP's own guess does not
+    (templeRing: 46,269 at 0.293 px and 2.5° against 47,509 at 0.296 px and 0.9°), and the data cannot
+    tell the two apart; so the prediction's intrinsics are kept only where they register more views or
+    explain more observations, and otherwise the mapper does what COLMAP alone would."""
+    most = max(v[0] for v in score.values())
+    top = {k: v for k, v in score.items() if v[0] == most}
+    obs = max(v[1] for v in top.values())
+    close = {k: v[2] for k, v in top.items() if v[1] >= CLOSE_OBS * obs}
+    low = min(close.values())
+    ba = [k for k in close if k.startswith("BA") and close[k] * (1 - BA_EDGE) <= low]
+    own = [k for k in close if k.startswith("mapper (COLMAP's intrinsics)")]
+    return min(ba or own or close, key=close.get)
+
+
+CLOSE_OBS = 0.9
+# BA from a good start and the mapper reach the same cameras at errors up to ~11 % apart (a synthetic
+# scene 3° off: 0.130 px against 0.117 px); a mapper run gone wrong is ~50 % worse (0.74 against 0.50 px)
+BA_EDGE = 0.2
+
+
+def _mapped(models: dict, name: str, db, tmp, opts: Options, num_views: int) -> None:
+    """COLMAP's mapper from scratch, opts.mapper_runs times from different seeds, into `models`."""
+    for seed in range(opts.mapper_runs):
+        key = name if seed == 0 else f"{name}, seed {seed}"
+        models[key] = solve.map_views(db, tmp, f"mapped_{len(models)}", fix_intrinsics=opts.fix_intrinsics,
+                                      num_views=num_views, seed=seed)
 
 
 def _default_K(cam) -> np.ndarray:

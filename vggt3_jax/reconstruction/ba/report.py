@@ -18,7 +18,8 @@ class RefineReport:
     reproj_after_px: float  # the same observations, refined cameras
     source: str = "SIFT"  # where the correspondences came from: "SIFT" or "track head"
     path: str = "none"  # "BA", "BA + mapper", "mapper", "mapper (COLMAP's intrinsics)" or "none"
-    criterion: dict = dataclasses.field(default_factory=dict)  # agreeing_pairs, ..., candidates {path: [views, obs]}
+    # agreeing_pairs, ..., candidates {name: [views, observations, mean reprojection px]}, chosen
+    criterion: dict = dataclasses.field(default_factory=dict)
     pairs_matched: int = 0
     pairs_verified: int = 0
     scale: float = 1.0  # of the Sim(3) that brought the refined cameras into the prediction's frame
@@ -55,11 +56,13 @@ class RefineReport:
                "mapper": "COLMAP's incremental mapper (from the predicted intrinsics)",
                "mapper (COLMAP's intrinsics)": "COLMAP's incremental mapper (from COLMAP's own focal length guess)"
                }[self.path]
-        tried = ", ".join(f"{k}: {v[0]} views, {v[1]} observations" for k, v in self.criterion.get("candidates",
-                                                                                                   {}).items())
+        tried = ", ".join(f"{k}: {v[0]} views, {v[1]} observations, {v[2]:.2f} px"
+                          for k, v in self.criterion.get("candidates", {}).items())
         out = [f"bundle adjustment: {len(self.refined)} of {total} views registered by {how}",
                f"  BA from the prediction {'tried' if 'BA' in self.path or 'BA' in tried else 'not tried'}: "
-               f"{self._why()}; chosen of {tried}: the most views, then observations (BA's counted 5 % up)",
+               f"{self._why()}; {self.criterion.get('chosen', self.path)} chosen of {tried}: the most views, then of "
+               f"those within 10 % of the most observations BA if within 25 % of the lowest reprojection error, "
+               f"else the lowest from COLMAP's intrinsics, else the lowest",
                f"  {self.pairs_matched} view pairs matched, {self.pairs_verified} verified, {self.tracks} tracks "
                f"({self.source}); median reprojection error {self.reproj_before_px:.2f} px (predicted cameras) -> "
                f"{self.reproj_after_px:.2f} px"]

@@ -112,19 +112,20 @@ def filter_model(model, max_px: float, min_obs: int, keep: set) -> None:
             model.deregister_frame(model.images[image_id].frame_id)
 
 
-def mapper_options(*, fix_intrinsics: bool, num_views: int) -> pycolmap.IncrementalPipelineOptions:
+def mapper_options(*, fix_intrinsics: bool, num_views: int, seed: int = 0) -> pycolmap.IncrementalPipelineOptions:
     opts = pycolmap.IncrementalPipelineOptions()
     opts.num_threads = min(os.cpu_count() or 1, 8)
-    opts.random_seed = 0
+    opts.random_seed = seed
     opts.min_model_size = min(10, max(2, num_views // 2))
     opts.ba_refine_focal_length = opts.ba_refine_extra_params = not fix_intrinsics
     opts.mapper.abs_pose_refine_focal_length = opts.mapper.abs_pose_refine_extra_params = not fix_intrinsics
     return opts
 
 
-def map_views(db_path, folder: str, name: str, *, fix_intrinsics: bool, num_views: int, start=None):
+def map_views(db_path, folder: str, name: str, *, fix_intrinsics: bool, num_views: int, start=None, seed: int = 0):
     """COLMAP's incremental mapper -> its largest model, or None. `start`: a model to continue from
-    (the views bundle adjustment placed), the mapper then registers the others."""
+    (the views bundle adjustment placed), the mapper then registers the others. `seed`: its RANSAC's
+    (runs from other seeds can converge elsewhere: another initial pair, another local minimum)."""
     out = os.path.join(folder, name)
     os.makedirs(out, exist_ok=True)
     kw = {}
@@ -132,7 +133,7 @@ def map_views(db_path, folder: str, name: str, *, fix_intrinsics: bool, num_view
         kw["input_path"] = os.path.join(folder, "start")
         os.makedirs(kw["input_path"], exist_ok=True)
         start.write(kw["input_path"])
-    opts = mapper_options(fix_intrinsics=fix_intrinsics, num_views=num_views)
+    opts = mapper_options(fix_intrinsics=fix_intrinsics, num_views=num_views, seed=seed)
     opts.fix_existing_frames = start is not None  # the adjusted views stay; a last adjustment moves all
     with native_quiet():
         models = pycolmap.incremental_mapping(db_path, folder, out, opts, **kw)
