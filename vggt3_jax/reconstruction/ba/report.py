@@ -56,13 +56,14 @@ class RefineReport:
                "mapper": "COLMAP's incremental mapper (from the predicted intrinsics)",
                "mapper (COLMAP's intrinsics)": "COLMAP's incremental mapper (from COLMAP's own focal length guess)"
                }[self.path]
-        tried = ", ".join(f"{k}: {v[0]} views, {v[1]} observations, {v[2]:.2f} px"
+        tried = "; ".join(f"{k} ({v[0]} views, {v[1]} observations, {v[2]:.2f} px)"
                           for k, v in self.criterion.get("candidates", {}).items())
         out = [f"bundle adjustment: {len(self.refined)} of {total} views registered by {how}",
                f"  BA from the prediction {'tried' if 'BA' in self.path or 'BA' in tried else 'not tried'}: "
-               f"{self._why()}; {self.criterion.get('chosen', self.path)} chosen of {tried}: the most views, then of "
-               f"those within 10 % of the most observations BA if within 25 % of the lowest reprojection error, "
-               f"else the lowest from COLMAP's intrinsics, else the lowest",
+               f"{self._why()}",
+               f"  chosen: {self.criterion.get('chosen', self.path)}, of {tried} (the most views; then, of those "
+               f"within 10 % of the most observations, BA if within 25 % of the lowest reprojection error, else "
+               f"the lowest from COLMAP's intrinsics, else the lowest)",
                f"  {self.pairs_matched} view pairs matched, {self.pairs_verified} verified, {self.tracks} tracks "
                f"({self.source}); median reprojection error {self.reproj_before_px:.2f} px (predicted cameras) -> "
                f"{self.reproj_after_px:.2f} px"]
