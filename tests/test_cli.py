@@ -227,12 +227,18 @@ def test_ctrl_c_or_sigterm_at_any_phase_is_one_line_and_no_output(tmp_path):
     import time
 
     example = os.path.join(ROOT, "vggt3_jax", "demo", "example")
+    cmd = [sys.executable, os.path.join(ROOT, "infer.py"), example, "--checkpoint", "demo", "--stream-chunk", "1"]
+    # the delays are shares of an uninterrupted run's time once its programs are in the compilation cache
+    # (fixed delays missed the later phases where the cache made the run shorter than them)
+    for k in range(2):
+        t = time.perf_counter()
+        subprocess.run(cmd + ["--output", str(tmp_path / f"whole{k}")], check=True, capture_output=True)
+    whole = time.perf_counter() - t
     interrupted = 0
-    for delay, sig in ((1.0, signal.SIGINT), (4.0, signal.SIGTERM), (8.0, signal.SIGINT), (6.0, signal.SIGTERM)):
-        out = tmp_path / f"out{delay}"
-        p = subprocess.Popen([sys.executable, os.path.join(ROOT, "infer.py"), example, "--checkpoint", "demo",
-                              "--stream-chunk", "1", "--output", str(out)], stdout=subprocess.PIPE,
-                             stderr=subprocess.PIPE, text=True)
+    for share, sig in ((0.0, signal.SIGINT), (0.35, signal.SIGTERM), (0.85, signal.SIGINT), (0.6, signal.SIGTERM)):
+        delay = max(1.0, share * whole)  # 1 s: while JAX imports
+        out = tmp_path / f"out{share}"
+        p = subprocess.Popen(cmd + ["--output", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         time.sleep(delay)
         if p.poll() is not None:  # finished first: nothing to interrupt at this delay
             p.communicate()
@@ -244,7 +250,8 @@ def test_ctrl_c_or_sigterm_at_any_phase_is_one_line_and_no_output(tmp_path):
         if p.returncode == 0:  # it finished between poll and signal: complete outputs, then a quiet exit
             assert (out / "predictions.npz").is_file() and lines == [], lines
             continue
-        assert p.returncode == 128 + sig and lines == ["interrupted: nothing was written"], (delay, p.returncode, lines)
-        assert not out.exists() and not [f for f in os.listdir(tmp_path) if f.startswith(f".out{delay}")]
+        assert p.returncode == 128 + sig and lines == ["interrupted: nothing was written"], (delay, whole, p.returncode,
+                                                                                          lines)
+        assert not out.exists() and not [f for f in os.listdir(tmp_path) if f.startswith(f".out{share}")]
         interrupted += 1
     assert interrupted >= 3, "the run finished before most interrupts: it was too short to test"
