@@ -19,7 +19,6 @@ def from_colmap(sparse_dir: str, image_dir: str, depth_dir: str | None = None, d
     one per image (`read_depth_map`: COLMAP's NAME.geometric.bin / .photometric.bin, .npy, 16-bit .png,
     MegaDepth's .h5; values × depth_scale = depth along the optical axis). Distortion is ignored (each
     camera's calibration matrix is used): give undistorted images (`colmap image_undistorter`)."""
-
     if not os.path.isdir(sparse_dir):
         raise InputError(f"{sparse_dir}: no such folder; expected a COLMAP sparse model (cameras/images.bin|txt)")
     if depth_dir is not None and not os.path.isdir(depth_dir):

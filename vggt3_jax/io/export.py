@@ -111,7 +111,6 @@ def write_colmap(folder: str, names, orig_hw, K_orig, extrinsic, xyz, rgb, uv_or
     image sizes, each 3-D point observed by the pixel it came from. One `camera_model` camera per image
     (zero distortion), or with `shared` one for all (view 0's; every image must have its size).
     params: {view index: the model's parameters} where something estimated them (bundle adjustment)."""
-
     camera_params(camera_model, K_orig[0])  # the model name checked before anything is written
     if shared and len({tuple(hw) for hw in orig_hw}) > 1:
         raise ValueError("shared camera: the images have different sizes; one camera needs images of one size")

@@ -69,13 +69,13 @@ class CameraHead(nnx.Module):
         token norm is recomputed where it is read (one [s, 2C] buffer less to keep); `views.iterate`
         runs the refinement iterations (in memory: a `lax.scan`, one iteration's buffers reused)."""
         b, s, _ = cam_tokens_bsc.shape
-        keep = jnp.ones((b, s), bool) if view_mask is None else view_mask.astype(bool)
+        keep = views.keys_mask(jnp.ones((b, s), bool) if view_mask is None else view_mask.astype(bool))
 
         def iteration(pred, first):  # pred starts at 0: 0 + delta is delta exactly, as the first iteration's
             h = views.map(_modulated, (cam_tokens_bsc, pred), (first,))
             for i in range(len(self.trunk)):
                 kv = views.map_whole(_keys_values, (h,), static=(i,))
-                h = views.map(_attended, (h,), (*kv, views.keys_mask(keep)), static=(i,), into=h)
+                h = views.map(_attended, (h,), (*kv, keep), static=(i,), into=h)
             return views.map(_refined, (h, pred))  # (pred, its activated pose)
 
         zero = jnp.zeros((b, s, POSE_DIM), jnp.promote_types(self.empty_pose_tokens.dtype, cam_tokens_bsc.dtype))

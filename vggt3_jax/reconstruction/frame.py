@@ -93,7 +93,6 @@ def _sim3d(result) -> Sim3:
 def _least_squares(src, dst, rotation=None) -> Sim3:
     """Umeyama (pycolmap.estimate_sim3d), or s and t alone for a known rotation."""
     if rotation is None:
-
         est = pycolmap.estimate_sim3d(src, dst)
         if est is not None:
             return _sim3d(est)
@@ -121,7 +120,6 @@ def fit(pred_ext, given_ext, names: list[str], seed: int = 0):
                          "distinct centres to fix the scale")
     sv = [np.linalg.svd(c - c.mean(0), compute_uv=False) for c in (src, dst)]
     if len(src) >= 3 and min(v[1] / v[0] for v in sv) > COLLINEAR:
-
         opts = pycolmap.RANSACOptions()
         opts.max_error, opts.random_seed = INLIER_FRACTION * spread, seed
         est = pycolmap.estimate_sim3d_robust(src, dst, opts)

@@ -62,7 +62,6 @@ def _colmap_txt(path: str) -> dict:
 def _colmap_model(folder: str) -> dict:
     if os.path.isfile(os.path.join(folder, "images.txt")):
         return _colmap_txt(os.path.join(folder, "images.txt"))
-
     try:
         rec = pycolmap.Reconstruction(folder)
     except Exception as e:  # pycolmap raises its own types for missing or damaged files
